@@ -19,9 +19,9 @@ for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL
 
 import numpy as np  # noqa: E402
 
-from needlenav.estimation.spbn_ekf import SpbnEKF, run_reference  # noqa: E402
-from needlenav.estimation.spbn_simulate import simulate_spbn  # noqa: E402
-from needlenav.io.insertion_log import InsertionLog  # noqa: E402
+from needlenav.estimation.data import InsertionLog  # noqa: E402
+from needlenav.estimation.needles.spbn.ekf import SpbnEKF, run_reference  # noqa: E402
+from needlenav.estimation.needles.spbn.simulate import simulate_spbn  # noqa: E402
 
 
 def tiled_log(n_steps: int) -> InsertionLog:

@@ -44,8 +44,8 @@ def _best(fn, repeat):
 
 
 def bench_filters(repeat: int = 5) -> dict:
-    from needlenav.estimation.models import get_model, make_filter
-    from needlenav.estimation.pose_filters import GatedEKF
+    from needlenav.estimation.filters.sequential import GatedEKF
+    from needlenav.estimation.registry import get_model, make_filter
 
     cases = {"spbn": ("p1", 0.14), "pbn4": ("helix", 0.14)}
     out = {}
@@ -76,10 +76,10 @@ def bench_filters(repeat: int = 5) -> dict:
 def breakdown(n: int = 20000) -> dict:
     """Microseconds per call of the kernels one EKF step makes (Python-called: includes
     ~0.2-0.5 us of numba dispatch each, which the compiled loops do not pay)."""
-    from needlenav.estimation import kalman
-    from needlenav.estimation import pbn4_model as pm
-    from needlenav.estimation import spbn_model as sm
-    from needlenav.estimation.pbn4_simulate import simulate as simulate_pbn4
+    from needlenav.estimation.filters import kalman
+    from needlenav.estimation.needles.pbn4 import model as pm
+    from needlenav.estimation.needles.pbn4.simulate import simulate as simulate_pbn4
+    from needlenav.estimation.needles.spbn import model as sm
 
     res = {}
     eps = sm.epsilon(1.25)

@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from needlenav.estimation import pbn4_ekf as pe
-from needlenav.estimation import pbn4_simulate as ps
+from needlenav.estimation.needles.pbn4 import ekf as pe
+from needlenav.estimation.needles.pbn4 import simulate as ps
 
 
 def main(argv=None) -> int:

@@ -124,8 +124,8 @@ def markdown(s: dict) -> str:
 
 
 def profile(args) -> int:
-    from needlenav.planning.base import NeedleSpec, PlanningProblem
     from needlenav.planning.planners.ksv import KSVPlanner
+    from needlenav.planning.problem import NeedleSpec, PlanningProblem
     from needlenav.scene.entry import entry_points
     from needlenav.scene.mni import load_mni_scene, mni_queries
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from needlenav.planning.base import NeedleSpec, PlanningProblem
+from needlenav.planning.problem import NeedleSpec, PlanningProblem
 from needlenav.scene import Scene, Volume
 
 

@@ -817,7 +817,7 @@ def _plan_api(**kw):
 
 
 def _needle(**kw):
-    from needlenav.planning.base import NeedleSpec
+    from needlenav.planning.problem import NeedleSpec
 
     return NeedleSpec(**kw)
 

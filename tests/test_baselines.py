@@ -5,10 +5,10 @@ import pytest
 
 from needlenav.errors import BadInputError, NoFeasiblePathError
 from needlenav.geometry.cardinal_spline import CardinalSpline, smooth_with_cardinal_spline
-from needlenav.planning.base import NeedleSpec, PlanningProblem, get_planner
 from needlenav.planning.planners.astar import AStarPlanner
 from needlenav.planning.planners.ellipsoidal import EllipsoidalPlanner, GrowingEllipsoid
 from needlenav.planning.planners.rg_rrt import RGRRTPlanner, arc_to, sample_arc
+from needlenav.planning.problem import NeedleSpec, PlanningProblem, get_planner
 from needlenav.planning.rrt_star import FreeSpace, TreeEvent
 from needlenav.planning.verify import verify_path
 from needlenav.scene import Scene, Volume

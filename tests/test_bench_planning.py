@@ -1,7 +1,6 @@
 """`needlenav bench planning`: statistics, backends (Dask == process), resume, outputs, CLI errors."""
 
 import csv
-import io
 import json
 import shutil
 
@@ -10,10 +9,10 @@ import numpy as np
 import pytest
 
 from needlenav.bench import stats
-from needlenav.bench.backends import run_jobs
-from needlenav.bench.planning import CSV_HEAD, run_planning_bench
+from needlenav.bench.planning.experiment import CSV_HEAD, run_planning_bench
 from needlenav.cli import main
 from needlenav.errors import BadInputError
+from needlenav.jobs.runner import run_jobs
 
 # ---------------------------------------------------------------- statistics
 

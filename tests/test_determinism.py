@@ -21,10 +21,10 @@ import json
 from pathlib import Path
 
 import pytest
+from test_bad_input_matrix import write_good_scene
 
 from needlenav.cli import main
 from needlenav.io.plan_json import strip_timing
-from test_bad_input_matrix import write_good_scene
 
 # from the side, through the obstacle ball at x = 10: the path must bend (k_max 0.1 allows it)
 QUERY = ["--entry", "27,0,1", "--target", "-6,1,0", "--entry-radius", "5", "--max-entries", "2", "--kmax", "0.1"]
@@ -70,7 +70,7 @@ BENCH_QUERIES = ({"name": "side", "entry": [27.0, 0.0, 1.0], "entry_radius_mm": 
 
 
 def _bench(scene, out: Path, backend: str) -> tuple[list[dict], dict]:
-    from needlenav.bench.planning import run_planning_bench
+    from needlenav.bench.planning.experiment import run_planning_bench
 
     run_planning_bench(out, quick=True, backend=backend, workers=2, methods=("ksv", "astar"),
                        scene={"obstacles": str(scene["obstacles"]), "brain": str(scene["brain"])},

@@ -2,11 +2,18 @@
 
 import numpy as np
 import pytest
-
 from _planning_scenes import ball_scene, problem
-from needlenav.planning import _eop_kernel
-from needlenav.planning.eop import (EOPParams, Evaluator, _rank_probabilities, control_polygon, controlled_mutation,
-                                    optimise_raw_path, optimise_raw_path_all)
+
+from needlenav.planning import kernels as _eop_kernel
+from needlenav.planning.eop import (
+    EOPParams,
+    Evaluator,
+    _rank_probabilities,
+    control_polygon,
+    controlled_mutation,
+    optimise_raw_path,
+    optimise_raw_path_all,
+)
 from needlenav.planning.rrt_star import FreeSpace
 from needlenav.planning.verify import verify_path
 

@@ -82,7 +82,7 @@ def test_unknown_filter_is_bad_input(tmp_path, capsys):
 
 
 def test_known_filter_without_an_implementation_is_not_available_yet(tmp_path, capsys, monkeypatch):
-    from needlenav.estimation import models
+    from needlenav.estimation import registry as models
 
     sim = _simulate(tmp_path)
     out = tmp_path / "est.csv"
@@ -104,8 +104,8 @@ def test_estimation_bench_quick_writes_contract_files_and_resumes(tmp_path, monk
     import csv
     import json
 
-    from needlenav.bench import estimation
-    from needlenav.bench.estimation import run_estimation_bench
+    from needlenav.bench.estimation import fig45 as estimation
+    from needlenav.bench.estimation.fig45 import run_estimation_bench
     from needlenav.errors import BadInputError
 
     # the two-segment study only (the four-segment section has its own tests)

@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from needlenav.errors import BadInputError
-from needlenav.estimation.spbn_ekf import SpbnEKF
-from needlenav.estimation.spbn_simulate import simulate_spbn
+from needlenav.estimation.data import EstimationParams
+from needlenav.estimation.needles.spbn.ekf import SpbnEKF
+from needlenav.estimation.needles.spbn.simulate import simulate_spbn
 from needlenav.io.estimate_csv import read_track, write_track
 from needlenav.io.insertion_log import read_insertion_log, write_insertion_log
-from needlenav.io.params import EstimationParams, parse_params, read_params, write_params
+from needlenav.io.params import parse_params, read_params, write_params
 
 HEADER = "t,l1,l2,s1_x,s1_y,s1_z,s2_x,s2_y,s2_z"
 ROWS = ["0,0,0,-1,0.6,0,-1,-0.6,0", "0.1,0.1,0.1,-0.9,0.6,0,-0.9,-0.6,0", "0.2,0.2,0.2,-0.8,0.6,0,,,"]

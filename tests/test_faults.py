@@ -8,13 +8,20 @@ import pytest
 from numba import njit
 
 from needlenav.errors import BadInputError
-from needlenav.estimation import faults, metrics
-from needlenav.estimation.kalman import predict_step, update_step
-from needlenav.estimation.ukf import cholesky_lower, predict_from_sigma, sigma_points, sigma_weights, update_from_sigma
+from needlenav.estimation import metrics
+from needlenav.estimation.filters import monitoring as faults
+from needlenav.estimation.filters.kalman import predict_step, update_step
+from needlenav.estimation.filters.ukf import (
+    cholesky_lower,
+    predict_from_sigma,
+    sigma_points,
+    sigma_weights,
+    update_from_sigma,
+)
 
 
 def _sim(profile="p2", sigma=0.21, seed=51, length=50.0):
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
     return simulate_spbn(profile, sigma, seed, length_mm=length)
 
 
@@ -52,7 +59,7 @@ def test_a_frozen_sensor_is_detected_and_a_still_needle_is_not():
 
 
 def test_frozen_samples_are_dropped_and_counted_in_the_output():
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
 
     sim = _sim(length=30.0)
     log, mask = faults.inject_freeze(sim.log, 0, 120, 30)
@@ -69,7 +76,7 @@ def _roll_p95(sim, tr):
 
 
 def test_gated_ekf_keeps_its_roll_under_two_percent_5mm_outliers():
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
 
     sim = _sim("p4", 0.28, 52, 110.0)
     gated = dataclasses.replace(sim.params, gate=float(faults.gate_threshold(6, 1e-3)))
@@ -84,7 +91,7 @@ def test_gated_ekf_keeps_its_roll_under_two_percent_5mm_outliers():
 
 @pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
 def test_per_sensor_gates_reject_outliers_and_keep_clean_samples(kind):
-    from needlenav.estimation.pose_filters import make_pose_filter
+    from needlenav.estimation.filters.sequential import make_pose_filter
 
     sim = _sim("p1", 0.14, 54, 40.0)
     bad, mask = faults.inject_outliers(sim.log, 0.05, 5.0, 55)
@@ -95,7 +102,7 @@ def test_per_sensor_gates_reject_outliers_and_keep_clean_samples(kind):
 
 
 def test_a_filter_that_loses_track_flags_it_and_reacquires():
-    from needlenav.estimation.pose_filters import make_pose_filter
+    from needlenav.estimation.filters.sequential import make_pose_filter
 
     sim = _sim("p1", 0.07, 56, 60.0)
     # the tracker frame jumps by 8 mm at row 300 (a coil knocked, a field distortion):
@@ -109,7 +116,7 @@ def test_a_filter_that_loses_track_flags_it_and_reacquires():
     assert low[300:330].any() and not low[:290].any()
     # re-acquisition frees the position only: the steering coefficient and heading survive
     xs, _, _ = make_pose_filter(sim.params, "ekf").run_states(log)
-    from needlenav.estimation import spbn_model as sm
+    from needlenav.estimation.needles.spbn import model as sm
     k1_true = sim.params.simulation["k1_true"]
     assert abs(xs[-1, sm.IK1] / k1_true - 1.0) < 0.5
     # after re-acquisition the estimate follows the (shifted) readings again
@@ -118,7 +125,7 @@ def test_a_filter_that_loses_track_flags_it_and_reacquires():
 
 
 def test_a_blind_stretch_is_flagged_low_confidence():
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
 
     sim = _sim("p2", 0.14, 57, 40.0)
     log = faults.drop_samples(sim.log, np.zeros_like(sim.log.valid) | (np.arange(len(sim.log)) >= 150)[:, None]
@@ -226,8 +233,8 @@ def test_ukf_covariance_stays_symmetric_positive_definite_over_1e5_random_steps(
 # --- batch studies ------------------------------------------------------------------------
 
 def test_batch_study_over_a_folder_writes_every_estimate_and_reports_bad_inputs(tmp_path):
+    from needlenav.bench.estimation.batch import run_many, run_study, study_jobs
     from needlenav.cli import main
-    from needlenav.estimation.batch import run_many, run_study, study_jobs
     from needlenav.io.estimate_csv import read_track
 
     for i, prof in enumerate(("p1", "p3")):
@@ -243,7 +250,7 @@ def test_batch_study_over_a_folder_writes_every_estimate_and_reports_bad_inputs(
     for r in res[1:]:
         tr = read_track(r.job.out_path)
         assert tr.position.shape == (r.rows, 2, 3) and "low_confidence" in tr.extras
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
     sims = [simulate_spbn("p1", 0.14, s, length_mm=20.0) for s in (1, 2)]
     tracks = run_many(sims[0].params, [s.log for s in sims], "ukf")
     assert len(tracks) == 2 and tracks[0].position.shape[0] == len(sims[0].log)
@@ -261,7 +268,7 @@ def _row(method, cond, roll, et, sps, sigma=0.28):
 
 
 def test_default_filter_is_the_fastest_of_the_accurate_ones():
-    from needlenav.estimation import comparison
+    from needlenav.bench.estimation import filters as comparison
 
     rows = []
     for cond in ("clean", "outliers", "wrong_roll", "dropouts", "5dof", "5dof_wrong_roll"):

@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_bad_input_matrix import write_good_scene
 
 KILL_SEED = 20261214
@@ -41,7 +40,7 @@ MAX_ENTRIES = 4  # 16 jobs: room for two kills even when jobs finish fast
 
 BENCH_SCRIPT = """
 import json, sys
-from needlenav.bench.planning import run_planning_bench
+from needlenav.bench.planning.experiment import run_planning_bench
 c = json.loads(sys.argv[1])
 run_planning_bench(c["out"], quick=True, backend=c["backend"], workers=c["workers"], methods=tuple(c["methods"]),
                    scene=c["scene"], query_list=tuple(c["queries"]), queries=len(c["queries"]),
@@ -177,7 +176,7 @@ def test_a_torn_last_log_line_loses_no_record_written_after_it(scene, reference,
     (out / "bench_config.json").write_text((reference / "bench_config.json").read_text())
     # two finished jobs, then a kill in the middle of writing the third
     (out / "jobs.jsonl").write_text(lines[0] + "\n" + lines[1] + "\n" + lines[2][: len(lines[2]) // 2])
-    from needlenav.bench.planning import read_log, run_planning_bench
+    from needlenav.bench.planning.experiment import read_log, run_planning_bench
 
     cfg = _bench_config(scene, out)
     run_planning_bench(out, quick=True, backend="serial", methods=METHODS, scene=cfg["scene"],
@@ -241,7 +240,7 @@ class DyingPlanner:
     VICTIM: tuple | None = None
 
     def plan(self, problem, rng):
-        from needlenav.planning.base import PathResult
+        from needlenav.planning.problem import PathResult
 
         if self.VICTIM is not None and np.allclose(problem.entry, self.VICTIM):
             os.kill(os.getpid(), signal.SIGKILL)
@@ -252,8 +251,8 @@ class DyingPlanner:
 
 @pytest.fixture
 def dying(monkeypatch, scene):
-    from needlenav.planning import base
-    from needlenav.planning.base import NeedleSpec
+    from needlenav.planning import problem as base
+    from needlenav.planning.problem import NeedleSpec
     from needlenav.scene.entry import entry_points
     from needlenav.scene.loading import load_scene
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from needlenav.estimation import five_dof as fd
 from needlenav.estimation import metrics
-from needlenav.estimation import spbn_model as sm
+from needlenav.estimation.needles import five_dof as fd
+from needlenav.estimation.needles.spbn import model as sm
 
 
 def _fd_jac(fun, x, h=1e-7):
@@ -43,8 +43,8 @@ def test_spbn_direction_is_the_tip_frame_x_axis():
 
 
 def test_pbn4_direction_is_the_tip_x_axis_and_its_jacobian_is_consistent():
-    from needlenav.estimation import pbn4_model as pm
-    from needlenav.estimation.pbn4_simulate import simulate
+    from needlenav.estimation.needles.pbn4 import model as pm
+    from needlenav.estimation.needles.pbn4.simulate import simulate
 
     sim = simulate("helix", 0.07, 3, length_mm=40.0)
     needle = pm.Pbn4Needle(radius_mm=sim.params.radius_mm, k=sim.params.k)
@@ -58,7 +58,7 @@ def test_pbn4_direction_is_the_tip_x_axis_and_its_jacobian_is_consistent():
 
 
 def test_simulated_directions_are_unit_noisy_and_missing_with_the_position():
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
 
     sim = simulate_spbn("p1", 0.07, 1, length_mm=20.0, drop_fraction=0.1)
     exact = fd.add_directions(sim.log, sim.truth, 0.0, 0)
@@ -82,8 +82,8 @@ def _roll_stats(sim, track):
 
 @pytest.mark.parametrize("kind", ["ekf", "ukf"])
 def test_directions_improve_the_roll_of_a_steering_insertion(kind):
-    from needlenav.estimation.models import make_filter
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
+    from needlenav.estimation.registry import make_filter
 
     sim = simulate_spbn("p3", 0.28, 44, length_mm=60.0)
     with_dir = fd.add_directions(sim.log, sim.truth, 0.5, 45)
@@ -95,8 +95,8 @@ def test_directions_improve_the_roll_of_a_steering_insertion(kind):
 def test_directions_survive_the_log_file_and_a_rotated_tracker_frame(tmp_path):
     from scipy.spatial.transform import Rotation
 
-    from needlenav.estimation.models import make_filter
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
+    from needlenav.estimation.registry import make_filter
     from needlenav.io.insertion_log import read_insertion_log, write_insertion_log
 
     M = np.eye(4)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from needlenav.estimation.spbn_ekf import follow_lag
+from needlenav.estimation.needles.spbn.ekf import follow_lag
 
 
 def lag_by_definition(clock, lengths):

@@ -14,12 +14,11 @@ half-written output — fails the test with the example that caused it.
 
 from __future__ import annotations
 
-import io
 import contextlib
 import copy
 import csv
+import io
 import json
-import math
 import tempfile
 from pathlib import Path
 
@@ -228,7 +227,7 @@ def _toml_text(doc) -> str:
 @given(text=st.one_of(toml_docs().map(_toml_text), st.text(max_size=200)))
 @example(text="model = []\n")  # found by this test: an unhashable model raised TypeError
 def test_params_reader_returns_params_or_a_clean_error(folder, text):
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
     from needlenav.io.params import read_params
 
     _count("params_toml")

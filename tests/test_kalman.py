@@ -2,11 +2,17 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from needlenav.errors import NeedlenavError
-from needlenav.estimation.kalman import (ExtendedKalmanFilter, mahalanobis, predict_step,
-                                         update_step, wrap_angle)
+from needlenav.estimation.filters.kalman import (
+    ExtendedKalmanFilter,
+    mahalanobis,
+    predict_step,
+    update_step,
+    wrap_angle,
+)
 
 
 def _spd(rng, n, scale=1.0):

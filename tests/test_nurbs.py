@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from needlenav.geometry.nurbs import (NurbsCurve, basis_functions, curvature, knot_vector,
-                                      rational_derivatives)
+from needlenav.geometry.nurbs import NurbsCurve, basis_functions, curvature, knot_vector, rational_derivatives
 
 CTRL = np.array([[0, 0, 0], [10, 5, 0], [20, -3, 2], [30, 0, 0], [40, 2, 1.0], [50, 0, 0]])
 

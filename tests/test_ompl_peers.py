@@ -4,12 +4,11 @@ import sys
 
 import numpy as np
 import pytest
+from test_baselines import box_scene, problem
 
 from needlenav.errors import BadInputError
-from needlenav.planning.base import get_planner
+from needlenav.planning.problem import get_planner
 from needlenav.planning.verify import verify_path
-
-from test_baselines import box_scene, problem
 
 ompl = pytest.importorskip("ompl")
 
@@ -73,6 +72,6 @@ def test_ompl_planners_say_the_extra_is_missing(monkeypatch):
     for name in ("ompl-rrtstar", "ompl-bitstar", "ompl-informed-rrtstar", "ompl-vana"):
         with pytest.raises(BadInputError, match="optional dependency ompl"):
             get_planner(name)
-    from needlenav.bench.planning import METHODS, available_methods
+    from needlenav.bench.planning.experiment import METHODS, available_methods
 
     assert available_methods(METHODS) == ["ksv", "ellipsoidal", "rg-rrt", "astar"]

@@ -7,8 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlenav.estimation.particle_filter import (ParticleFilter, effective_sample_size, gaussian_loglik_update,
-                                                  normalise_log_weights, systematic_resample)
+from needlenav.estimation.filters.particle import (
+    ParticleFilter,
+    effective_sample_size,
+    gaussian_loglik_update,
+    normalise_log_weights,
+    systematic_resample,
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -92,8 +97,8 @@ def test_pf_circular_estimate_across_the_wrap():
 
 def test_pose_pf_on_the_two_segment_needle_is_accurate_and_reproducible():
     from needlenav.estimation import metrics
-    from needlenav.estimation.models import make_filter
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
+    from needlenav.estimation.registry import make_filter
 
     sim = simulate_spbn("p4", 0.14, 31, length_mm=35.0)
     a = make_filter(sim.params, "pf", seed=3).run(sim.log)

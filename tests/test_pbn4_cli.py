@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from needlenav.cli import main
-from needlenav.estimation.pbn4_simulate import PROFILES
+from needlenav.estimation.needles.pbn4.simulate import PROFILES
 from needlenav.io.estimate_csv import read_track
 from needlenav.io.insertion_log import log_columns, read_insertion_log
 from needlenav.io.params import read_params
@@ -106,7 +106,7 @@ def test_wrong_length_qp_exits_2(simdir, tmp_path, capsys):
 
 
 def test_four_segment_bench_section_writes_its_table_and_resumes(tmp_path, monkeypatch):
-    from needlenav.bench import estimation_pbn4 as b4
+    from needlenav.bench.estimation import pbn4 as b4
 
     monkeypatch.setattr(b4, "_config", lambda quick: {"version": 1, "quick": True, "cases": ["helix"],
                                                       "sigmas": [0.14], "repetitions": 1, "skip_mm": 10.0})

@@ -8,12 +8,12 @@ import pytest
 
 from needlenav.errors import BadInputError
 from needlenav.estimation import metrics as me
-from needlenav.estimation import pbn4_ekf as pe
-from needlenav.estimation import pbn4_geometric as pg
-from needlenav.estimation import pbn4_model as pm
-from needlenav.estimation import pbn4_simulate as ps
-from needlenav.estimation.models import get_model, make_filter
-from needlenav.io.insertion_log import InsertionLog
+from needlenav.estimation.data import InsertionLog
+from needlenav.estimation.needles.pbn4 import ekf as pe
+from needlenav.estimation.needles.pbn4 import geometric as pg
+from needlenav.estimation.needles.pbn4 import model as pm
+from needlenav.estimation.needles.pbn4 import simulate as ps
+from needlenav.estimation.registry import get_model, make_filter
 
 
 def _errors(sim, track):
@@ -153,7 +153,7 @@ def test_geometric_orientation_is_right_on_clean_paired_data():
 # ---------------------------------------------------------------------- observability
 
 def test_roll_information_comes_from_the_distance_to_the_insertion_axis():
-    from needlenav.estimation import pbn4_observability as po
+    from needlenav.estimation.needles.pbn4 import observability as po
 
     needle = pm.Pbn4Needle()
     straight = pm.state_from_pose(np.zeros(5), np.zeros(4), np.zeros(4), needle.eps)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from needlenav.errors import BadInputError
-from needlenav.estimation import pbn4_model as pm
-from needlenav.estimation import pbn4_simulate as ps
-from needlenav.estimation.torsion import TorsionParams
+from needlenav.estimation.needles.pbn4 import model as pm
+from needlenav.estimation.needles.pbn4 import simulate as ps
+from needlenav.estimation.needles.torsion import TorsionParams
 
 NO_TORSION = TorsionParams(a_deg=0.0)
 

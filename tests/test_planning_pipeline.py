@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from _planning_scenes import ball_scene, problem
+
 from needlenav.errors import BadInputError
 from needlenav.geometry.nurbs import NurbsCurve
 from needlenav.io.plan_json import plan_to_dict, strip_timing
@@ -95,7 +95,7 @@ def test_metrics_of_a_straight_path():
 
 
 def test_distance_beyond_sqrt8_r_is_planned_with_the_fallback():
-    from needlenav.planning.base import NeedleSpec
+    from needlenav.planning.problem import NeedleSpec
 
     plan = plan_entry_area(SCENE, ENTRY, TARGET, NeedleSpec(kmax_per_mm=1.0), entry_radius_mm=0, seed=0)
     assert plan.feasible

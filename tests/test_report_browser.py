@@ -1,19 +1,19 @@
 """report.html in a real browser: headless Chromium, network off, software WebGL.
 
 Skipped (with the reason) only when no Chromium is installed; CI installs Debian's
-``chromium``. The driver (needlenav.report.browser) speaks the DevTools protocol over a
+``chromium``. The driver (tests/support/browser.py) speaks the DevTools protocol over a
 pipe and records JavaScript exceptions, console errors, error-level log entries and every
 URL requested; the last tests show that each check can fail.
 """
 
 from __future__ import annotations
 
+import _report_data as D
 import numpy as np
 import pytest
 
-import _report_data as D
 from needlenav.cli import main
-from needlenav.report.browser import find_chromium, open_page, png_pixels
+from support.browser import find_chromium, open_page, png_pixels
 from needlenav.scene.loading import load_scene
 
 pytestmark = pytest.mark.skipif(find_chromium() is None,

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 import re
 
+import _report_data as D
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import _report_data as D
 from needlenav.cli import main
 from needlenav.report.estimation_report import (
     estimation_report_html,

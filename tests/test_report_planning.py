@@ -6,10 +6,10 @@ import json
 import re
 from pathlib import Path
 
+import _report_data as D
 import numpy as np
 import pytest
 
-import _report_data as D
 from needlenav.cli import main
 from needlenav.report import figures as F
 from needlenav.report.planning_report import (

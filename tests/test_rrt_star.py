@@ -1,8 +1,8 @@
 """RRT* raw paths over a pluggable sample stream."""
 
 import numpy as np
-
 from _planning_scenes import ball_scene, problem
+
 from needlenav.planning.rrt_star import FreeSpace, GridSampler, RRTStarParams, grow_raw_paths
 from needlenav.planning.search_volume import EllipsoidRegion, KinematicSearchVolume
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 
+import _report_data as D
 import numpy as np
 import pytest
 
-import _report_data as D
 from needlenav.cli import main
 
 SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"

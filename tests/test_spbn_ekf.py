@@ -7,10 +7,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from needlenav.estimation import metrics
-from needlenav.estimation import spbn_model as sm
-from needlenav.estimation.spbn_ekf import SpbnEKF, run_reference
-from needlenav.estimation.spbn_geometric import run_geometric_spbn
-from needlenav.estimation.spbn_simulate import simulate_spbn
+from needlenav.estimation.needles.spbn import model as sm
+from needlenav.estimation.needles.spbn.ekf import SpbnEKF, run_reference
+from needlenav.estimation.needles.spbn.geometric import run_geometric_spbn
+from needlenav.estimation.needles.spbn.simulate import simulate_spbn
 
 
 def _errors(sim, params=None):

@@ -5,9 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from needlenav.estimation import spbn_model as sm
-from needlenav.estimation.spbn_simulate import offset_profile, simulate_spbn, PROFILE_K1
-from needlenav.estimation.torsion import TorsionParams, delta_phi, saturated_increment, simulate_torsion
+from needlenav.estimation.needles.spbn import model as sm
+from needlenav.estimation.needles.spbn.simulate import PROFILE_K1, offset_profile, simulate_spbn
+from needlenav.estimation.needles.torsion import (
+    TorsionParams,
+    delta_phi,
+    saturated_increment,
+    simulate_torsion,
+)
 
 EPS = sm.epsilon(1.25)
 OFFSETS = np.array([[-1.0, 0.6, 0.2], [-0.8, -0.6, -0.1]])

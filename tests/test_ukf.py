@@ -8,9 +8,17 @@ import numpy as np
 import pytest
 
 from needlenav.estimation import metrics
-from needlenav.estimation.kalman import update_step
-from needlenav.estimation.ukf import (UnscentedKalmanFilter, angle_mean, angle_residual, predict_from_sigma,
-                                      sigma_points, sigma_weights, update_from_sigma, weighted_mean)
+from needlenav.estimation.filters.kalman import update_step
+from needlenav.estimation.filters.ukf import (
+    UnscentedKalmanFilter,
+    angle_mean,
+    angle_residual,
+    predict_from_sigma,
+    sigma_points,
+    sigma_weights,
+    update_from_sigma,
+    weighted_mean,
+)
 
 
 def _spd(n, rng, scale=1.0):
@@ -108,7 +116,7 @@ def test_class_tracks_a_wrapping_angle_with_the_residual_hook():
 
 
 def _spbn(profile="p2", sigma=0.21, seed=11, length=45.0):
-    from needlenav.estimation.spbn_simulate import simulate_spbn
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
     return simulate_spbn(profile, sigma, seed, length_mm=length)
 
 
@@ -121,7 +129,7 @@ def _errors(sim, track, skip=10.0):
 
 
 def test_spbn_ukf_matches_the_ekf_accuracy():
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
 
     sim = _spbn()
     et_u, roll_u = _errors(sim, make_filter(sim.params, "ukf").run(sim.log))
@@ -131,7 +139,7 @@ def test_spbn_ukf_matches_the_ekf_accuracy():
 
 
 def test_spbn_ukf_converges_from_a_wrong_initial_roll():
-    from needlenav.estimation.models import make_filter
+    from needlenav.estimation.registry import make_filter
 
     sim = _spbn("p1", 0.14, 12, 60.0)
     wrong = dataclasses.replace(sim.params, initial_roll_deg=30.0)
@@ -142,8 +150,8 @@ def test_spbn_ukf_converges_from_a_wrong_initial_roll():
 
 
 def test_pbn4_ukf_tracks_the_four_segments():
-    from needlenav.estimation.models import get_model, make_filter
-    from needlenav.estimation.pbn4_simulate import simulate
+    from needlenav.estimation.needles.pbn4.simulate import simulate
+    from needlenav.estimation.registry import get_model, make_filter
 
     sim = simulate("helix", 0.14, 5, length_mm=30.0)
     assert get_model("pbn4").n_segments == 4
@@ -154,9 +162,10 @@ def test_pbn4_ukf_tracks_the_four_segments():
 
 
 def test_ukf_output_is_independent_of_the_tracker_frame():
-    from needlenav.estimation.models import make_filter
-    from needlenav.estimation.spbn_simulate import simulate_spbn
     from scipy.spatial.transform import Rotation
+
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
+    from needlenav.estimation.registry import make_filter
 
     M = np.eye(4)
     M[:3, :3] = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()

@@ -4,7 +4,7 @@
 
 Runs ``needlenav report`` on both, opens each report.html in a fresh headless Chromium
 with the network cut (DevTools offline emulation plus a dead proxy; see
-needlenav.report.browser) and writes into this folder:
+tests/support/browser.py) and writes into this folder:
 
 - planning_report.png, planning_report_3d.png (the 3D view alone),
 - estimation_report.png, estimation_report_3d.png,
@@ -23,9 +23,10 @@ import time
 from pathlib import Path
 
 from needlenav.cli import main as needlenav
-from needlenav.report.browser import find_chromium, open_page
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1] / "tests"))  # the browser driver is test tooling
+from support.browser import find_chromium, open_page  # noqa: E402
 
 
 def measure(target: Path, report: Path, name: str, selector: str, repeat: int) -> None:

@@ -5,7 +5,7 @@
     needlenav bench estimation --out DIR [--quick]
 
 Both write DIR/results.csv, DIR/summary.json, DIR/report.md and figures; a run restarted on
-the same DIR resumes. The estimation bench lives in ``needlenav.bench.estimation``
+the same DIR resumes. The estimation bench lives in ``needlenav.bench.estimation.fig45``
 (``run_estimation_bench(out_dir, quick, progress)``) and is imported only when asked for.
 """
 
@@ -74,7 +74,7 @@ def _planning(args) -> int:
         if not (args.ompl_budget > 0):
             raise BadInputError(f"--ompl-budget must be > 0 s, got {args.ompl_budget}")
         overrides["ompl_budget_s"] = args.ompl_budget
-    from ..bench.planning import run_planning_bench
+    from ..bench.planning.experiment import run_planning_bench
 
     summary = run_planning_bench(args.out, quick=args.quick, backend=args.backend, scheduler=args.scheduler,
                                  progress=progress, workers=args.workers, **overrides)
@@ -93,7 +93,7 @@ def _fmt(v) -> str:
 
 
 def _estimation(args) -> int:
-    from ..bench.estimation import run_estimation_bench
+    from ..bench.estimation.fig45 import run_estimation_bench
 
     run_estimation_bench(args.out, args.quick, progress)
     print(f"report: {args.out}/report.md")

@@ -6,7 +6,7 @@ from ._common import parse_integer
 
 
 def register(subparsers) -> None:
-    from ..estimation.models import FILTER_NAMES
+    from ..estimation.registry import FILTER_NAMES
 
     p = subparsers.add_parser(
         "estimate", help="estimate the needle tip poses from an insertion log",
@@ -22,7 +22,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..estimation.models import get_model, make_filter
+    from ..estimation.registry import get_model, make_filter
     from ..io.estimate_csv import write_track
     from ..io.insertion_log import read_insertion_log
     from ..io.params import read_params

@@ -58,11 +58,11 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    from ..io.atomic import staged_directory
     from ..io.markups import write_best_path, write_candidates, write_entry_target
     from ..io.plan_json import write_plan_json
-    from ..io.atomic import staged_directory
-    from ..planning.base import NeedleSpec, get_planner
     from ..planning.pipeline import plan_entry_area
+    from ..planning.problem import NeedleSpec, get_planner
     from ..scene.loading import load_scene
 
     # every argument is checked before the (slow) scene and before any output

@@ -57,7 +57,7 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise BadInputError(f"--out {out}: exists and is not a folder")
 
-    from ..scene.mni import COLORS, LABELS, mni_queries, mni_t1, load_mni_scene
+    from ..scene.mni import COLORS, LABELS, load_mni_scene, mni_queries, mni_t1
     from ..scene.segmentation import write_segmentation
 
     scene = load_mni_scene()

@@ -9,7 +9,7 @@ from ._common import parse_integer, parse_number
 
 
 def register(subparsers) -> None:
-    from ..estimation.models import MODELS
+    from ..estimation.registry import MODELS
 
     profiles = "; ".join(m.profile_help for m in MODELS.values())
     p = subparsers.add_parser(
@@ -28,7 +28,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..estimation.models import get_model
+    from ..estimation.registry import get_model
     from ..io.atomic import staged_directory
     from ..io.estimate_csv import write_track
     from ..io.insertion_log import write_insertion_log

@@ -13,33 +13,15 @@ import csv
 import io
 import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import BadInputError
+from ..estimation.data import PoseTrack
 from .atomic import write_text
 
 _POSE_FIELDS = ["x", "y", "z", "qw", "qx", "qy", "qz", "roll_deg"]
-
-
-@dataclass(frozen=True)
-class PoseTrack:
-    """Tip poses over time: t ndarray(T); position ndarray(T, N, 3) mm; quaternion
-    ndarray(T, N, 4) (w, x, y, z); roll_deg ndarray(T, N); pos_std_mm ndarray(T, N) or None;
-    extras: name -> ndarray(T) written after the contract's columns."""
-
-    t: np.ndarray
-    position: np.ndarray
-    quaternion: np.ndarray
-    roll_deg: np.ndarray
-    pos_std_mm: np.ndarray | None = None
-    extras: dict = field(default_factory=dict)
-
-    @property
-    def n_segments(self) -> int:
-        return int(self.position.shape[1])
 
 
 def track_columns(n_segments: int, truth: bool = False) -> list[str]:

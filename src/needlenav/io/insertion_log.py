@@ -19,37 +19,13 @@ import csv
 import io
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import BadInputError
+from ..estimation.data import InsertionLog
 from .atomic import write_text
-
-
-@dataclass(frozen=True)
-class InsertionLog:
-    """One insertion: T rows, N segments.
-
-    t ndarray(T) s; lengths ndarray(T, N) mm; sensors ndarray(T, N, 3) mm (tracker frame,
-    NaN where missing); valid ndarray(T, N) bool; directions ndarray(T, N, 3) or None
-    (unit sensor axes, NaN where missing).
-    """
-
-    t: np.ndarray
-    lengths: np.ndarray
-    sensors: np.ndarray
-    valid: np.ndarray
-    directions: np.ndarray | None = None
-    source: str = "<memory>"
-
-    @property
-    def n_segments(self) -> int:
-        return int(self.lengths.shape[1])
-
-    def __len__(self) -> int:
-        return int(self.t.shape[0])
 
 
 def log_columns(n_segments: int, with_directions: bool = False) -> list[str]:

@@ -27,7 +27,7 @@ frame would silently change the needle's geometry.
 
 The number of segments per model is :data:`N_SEGMENTS` (``spbn``: 2, ``pbn4``: 4); the
 per-state lengths of ``Qp``/``P0`` are checked by the model's filter, which knows its
-state size (see ``needlenav.estimation.models``).
+state size (see ``needlenav.estimation.registry``).
 """
 
 from __future__ import annotations
@@ -35,62 +35,18 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import tomli_w
 
 from ..errors import BadInputError
+from ..estimation.data import N_SEGMENTS, EstimationParams
 from .atomic import write_text
-
-N_SEGMENTS = {"spbn": 2, "pbn4": 4}
 
 _NEEDLE_KEYS = {"radius_mm", "k", "sensor_offsets_mm"}
 _FRAME_KEYS = {"insertion_frame"}
 _FILTER_KEYS = {"Qp", "Qm_mm2", "P0", "initial_roll_deg", "gate", "coupling_deg"}
-
-
-@dataclass(frozen=True)
-class EstimationParams:
-    """Validated ``PARAMS.toml``.
-
-    sensor_offsets_mm ndarray(N, 3); insertion_frame ndarray(4, 4) (tracker -> insertion);
-    Qp, P0: ndarray(()) scalar or ndarray(n_states) (P0 None = model default);
-    Qm_mm2: ndarray(()) or ndarray(3); initial_roll_deg float; gate float.
-    """
-
-    model: str
-    radius_mm: float
-    k: float
-    sensor_offsets_mm: np.ndarray
-    insertion_frame: np.ndarray = field(default_factory=lambda: np.eye(4))
-    Qp: np.ndarray | None = None
-    Qm_mm2: np.ndarray | None = None
-    P0: np.ndarray | None = None
-    initial_roll_deg: float = 0.0
-    gate: float = 0.0
-    coupling_deg: float | None = None
-    simulation: dict = field(default_factory=dict)
-    source: str = "<memory>"
-
-    @property
-    def n_segments(self) -> int:
-        return N_SEGMENTS[self.model]
-
-    def check_state_vector(self, name: str, n_states: int) -> np.ndarray | None:
-        """``Qp`` or ``P0`` expanded to ndarray(n_states); BadInputError if of the wrong length."""
-        v = getattr(self, name)
-        if v is None:
-            return None
-        v = np.asarray(v, dtype=float)
-        if v.ndim == 0:
-            return np.full(n_states, float(v))
-        if v.shape != (n_states,):
-            raise BadInputError(f"{self.source}: [filter] {name}: must be a number or a list of "
-                                f"{n_states} numbers (one per state of the {self.model} filter), "
-                                f"got {v.shape[0]}")
-        return v
 
 
 def _number(value, where: str, positive: bool = False, nonneg: bool = False) -> float:

@@ -71,8 +71,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.nurbs import NurbsCurve, basis_functions, curvature, knot_vector, rational_derivatives
-from . import _eop_kernel
-from .base import PlanningProblem
+from . import kernels as _eop_kernel
+from .problem import PlanningProblem
 from .rrt_star import FreeSpace
 
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PlanningProblem
 from .cost import CostWeights, f_cost
+from .problem import PlanningProblem
 from .verify import path_curvature
 
 METRIC_KEYS = ("length_mm", "normalized_length_pct", "d_min_mm", "d_mean_mm", "k_max_per_mm", "cost")

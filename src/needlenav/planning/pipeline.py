@@ -14,7 +14,7 @@ Steps (thesis Fig. 3.1):
    points within the radius, farthest-point decimation; its rng is ``seed``);
 3. one child seed per entry point, ``SeedSequence(seed).spawn(N)[i]``, so entry point i
    gets the same random stream whatever the number of workers;
-4. the planner chosen by name (:func:`needlenav.planning.base.get_planner`) plans each
+4. the planner chosen by name (:func:`needlenav.planning.problem.get_planner`) plans each
    entry point, in ``workers`` processes (``workers=1`` runs in this process); the scene
    goes to each worker once (pool initialiser), not once per task;
 5. every returned path is verified again (:func:`..verify.verify_path`) — a path that
@@ -43,10 +43,10 @@ from typing import Callable
 import numpy as np
 
 from ..errors import BadInputError, NeedlenavError, NoFeasiblePathError
-from .base import NeedleSpec, PlanningProblem, get_planner
 from .cost import CostWeights
 from .metrics import path_metrics
 from .plan import Candidate, Failure, Plan
+from .problem import NeedleSpec, PlanningProblem, get_planner
 from .verify import verify_path
 
 _WORKER: dict = {}

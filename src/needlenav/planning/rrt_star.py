@@ -47,7 +47,7 @@ from typing import Protocol
 import numpy as np
 from scipy import ndimage
 
-from .base import PlanningProblem
+from .problem import PlanningProblem
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ class FreeSpace:
     @cached_property
     def lookup(self):
         """The compiled field lookup (numba), or None without numba."""
-        from . import _eop_kernel
+        from . import kernels as _eop_kernel
 
         if not _eop_kernel.HAVE_NUMBA:
             return None

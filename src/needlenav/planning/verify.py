@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import PlanningProblem
+from .problem import PlanningProblem
 
 VERIFY_STEP_MM = 0.1
 MAX_POINT_SPACING_MM = 0.5

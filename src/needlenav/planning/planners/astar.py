@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ..base import PathResult, PlanningProblem
+from ..problem import PathResult, PlanningProblem
 from ..verify import VERIFY_STEP_MM, densify
 from .rg_rrt import workspace_box
 

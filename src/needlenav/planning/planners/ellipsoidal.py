@@ -36,7 +36,7 @@ import numpy as np
 
 from ...errors import NoFeasiblePathError
 from ...geometry.cardinal_spline import CardinalSpline
-from ..base import PathResult, PlanningProblem
+from ..problem import PathResult, PlanningProblem
 
 CHECK_SPACING_MM = 0.25
 

@@ -36,10 +36,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ..base import PathResult, PlanningProblem
 from ..cost import CostWeights
 from ..eop import EOPParams, optimise_raw_path_all
 from ..metrics import path_metrics
+from ..problem import PathResult, PlanningProblem
 from ..rrt_star import FreeSpace, GridSampler, RRTStarParams, grow_raw_paths
 from ..search_volume import EllipsoidRegion, KinematicSearchVolume
 from ..verify import verify_path

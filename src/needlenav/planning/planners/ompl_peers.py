@@ -55,7 +55,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import BadInputError, NoFeasiblePathError
-from ..base import PathResult, PlanningProblem
+from ..problem import PathResult, PlanningProblem
 from .rg_rrt import workspace_box
 
 CHECK_SPACING_MM = 0.25

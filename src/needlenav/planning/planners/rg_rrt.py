@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ..base import PathResult, PlanningProblem
+from ..problem import PathResult, PlanningProblem
 from ..verify import densify
 
 OUTPUT_SPACING_MM = 0.5

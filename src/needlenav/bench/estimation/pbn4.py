@@ -1,6 +1,6 @@
 """Four-segment table of `needlenav bench estimation` (thesis §4.3.2, §4.4.2, §4.5.2).
 
-Called by :mod:`needlenav.bench.estimation` (its ``_four_segment_section`` hook) after the
+Called by :mod:`needlenav.bench.estimation.fig45` (its ``_four_segment_section`` hook) after the
 sPBN study; writes ``DIR/pbn4/results.csv``, ``DIR/pbn4/summary.json`` and returns the
 markdown appended to ``DIR/report.md``. Resumable like the sPBN study (``DIR/pbn4/jobs.jsonl``).
 
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import write_csv, write_json
+from ...io.atomic import write_csv, write_json
 
 CASES = ("planar-c", "planar-s", "helix", "helix-tight", "paired")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
@@ -65,9 +65,10 @@ def _f(v):
 
 
 def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
-    from ..estimation import metrics, pbn4_model as pm
-    from ..estimation.models import get_model
-    from ..estimation.pbn4_ekf import Pbn4EKF, make_ekf
+    from ...estimation import metrics
+    from ...estimation.needles.pbn4 import model as pm
+    from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf
+    from ...estimation.registry import get_model
 
     model = get_model("pbn4")
     sim = model.simulate(case, sigma, _seed(case, sigma, rep))
@@ -141,7 +142,7 @@ def run_pbn4_section(out_dir, quick: bool = False, progress=None) -> str:
     cfg = _config(quick)
     cfg_path = out / "bench_config.json"
     if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg:
-        from ..errors import BadInputError
+        from ...errors import BadInputError
         raise BadInputError(f"{out}: holds a four-segment bench with other settings ({cfg_path})")
     if not cfg_path.exists():
         write_json(cfg_path, cfg)

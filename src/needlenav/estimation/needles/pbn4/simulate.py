@@ -14,7 +14,7 @@ Kinematics. (4.24) is integrated in the rear's arc length with classical RK4 (fo
 sub-steps per sample, offsets linear between samples) — finer than the filter's Euler
 step, so the filter does not see its own discretisation as the truth.
 
-Torsion (per segment, thesis (4.40)-(4.41) via :mod:`needlenav.estimation.torsion`).
+Torsion (per segment, thesis (4.40)-(4.41) via :mod:`needlenav.estimation.needles.torsion`).
 Segment i's increment is driven by its own tip offset delta_t,i while it leads
 (l_i > l_r). The sign of the twist is the sPBN's sgn(delta_t) carried to each orthogonal
 pair: a lead of segment 1 (delta_V > 0) or 2 (delta_H > 0) twists toward +phi, a lead of 3
@@ -35,10 +35,18 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import BadInputError
-from .pbn4_model import (DEFAULT_SENSOR_OFFSETS, N_SEG, SEG_SIGN, Pbn4Needle, rotation_to_quaternion,
-                         segment_point, state_from_pose, tip_offsets)
-from .torsion import TorsionParams
+from ....errors import BadInputError
+from ..torsion import TorsionParams
+from .model import (
+    DEFAULT_SENSOR_OFFSETS,
+    N_SEG,
+    SEG_SIGN,
+    Pbn4Needle,
+    rotation_to_quaternion,
+    segment_point,
+    state_from_pose,
+    tip_offsets,
+)
 
 
 def _ramp(s, s0, s1):
@@ -162,19 +170,19 @@ def torsion_field(lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray,
     The front of the needle (depth D = max_i l_i) carries the current twist Phi. Each step
     it changes by the sum of the leaders' increments, each driven by its own offset
     (4.41), saturated on Phi (4.40) and scaled by the front's advance / advance_ref_mm
-    (:mod:`needlenav.estimation.torsion`: Table 4.1's increment is per 0.1 mm; the twist
+    (:mod:`needlenav.estimation.needles.torsion`: Table 4.1's increment is per 0.1 mm; the twist
     is made where the needle cuts new tissue, so it is counted per mm of the front's
     advance, which bounds the twist laid down per mm of depth by (4.41)'s maximum);
     (D, Phi) is recorded as the front reaches new depth. Every segment at depth l_i has the twist the front had at l_i —
     follow-the-leader (phi_r(l) = phi_l(l)) for all four segments at once.
 
-    Why not :func:`needlenav.estimation.torsion.simulate_torsion` per segment: with four
+    Why not :func:`needlenav.estimation.needles.torsion.simulate_torsion` per segment: with four
     segments the leading role passes between segments several times per insertion (every
     quarter turn of a helix); each segment accumulating its own increments while it leads
     and snapping to the history when it stops gives torsion *jumps* of several degrees
     within a millimetre, which no needle shows. Here every phi_i is continuous.
     """
-    from .torsion import saturated_increment
+    from ..torsion import saturated_increment
 
     L = np.asarray(lengths, dtype=float)
     T, N = L.shape
@@ -296,18 +304,15 @@ def simulate_pbn4(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0
 def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
              insertion_frame=None, drop_fraction: float = 0.0, initial_twist_deg: float = 0.0,
              **kwargs):
-    """One insertion as a :class:`needlenav.estimation.models.Simulation` (log, truth, params).
+    """One insertion as a :class:`needlenav.estimation.registry.Simulation` (log, truth, params).
 
     ``insertion_frame`` ndarray(4, 4) M (tracker -> insertion, default identity): the log and
     the truth are written in the tracker frame p_tr = M^-1 p_ins. ``drop_fraction`` removes
     that share of sensor samples at random (missing cells; never a whole sensor).
     Further keyword arguments go to :func:`simulate_pbn4`.
     """
-    from ..io.estimate_csv import PoseTrack
-    from ..io.insertion_log import InsertionLog
-    from ..io.params import EstimationParams
-    from .models import Simulation
-    from .pbn4_ekf import DEFAULT_QP
+    from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
+    from .ekf import DEFAULT_QP
 
     if not (0.0 <= drop_fraction < 1.0):
         raise BadInputError(f"drop_fraction must lie in [0, 1), got {drop_fraction!r}")

@@ -30,9 +30,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
+from ...data import EstimationParams, InsertionLog, PoseTrack
 
 WINDOW_MM = 12.5
 
@@ -83,7 +81,7 @@ def geometric_frames(points, valid, other_points, other_valid, depth, window_mm=
 
 def run_geometric_spbn(log: InsertionLog, params: EstimationParams, window_mm: float = WINDOW_MM):
     """The geometric baseline on a 2-segment log; returns models.GeometricResult."""
-    from .models import GeometricResult
+    from ...data import GeometricResult
 
     M = np.asarray(params.insertion_frame, dtype=float)
     Rm, tm = M[:3, :3], M[:3, 3]

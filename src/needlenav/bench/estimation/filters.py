@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from ..io.atomic import write_csv
+from ...io.atomic import write_csv
 
 METHODS = ("ekf", "ukf", "pf", "geometric")
 CONDITIONS = ("clean", "wrong_roll", "outliers", "dropouts", "5dof", "5dof_wrong_roll")
@@ -64,7 +64,7 @@ def insertion_seed(model: str, case: str, sigma: float, rep: int) -> int:
     """The seed of one insertion; for the two-segment needle the Fig. 4.5 bench's own."""
     if model == "spbn":
         try:
-            from ..bench.estimation import _seed
+            from .fig45 import _seed
             return int(_seed(case, sigma, rep))
         except (ImportError, ValueError):
             pass
@@ -84,7 +84,7 @@ def jobs(quick: bool) -> list[tuple]:
 
 
 def _metrics(track, truth, depth, defined=None):
-    from . import metrics
+    from ...estimation import metrics
 
     late = depth - depth[0] >= SKIP_MM
     N = truth.position.shape[1]
@@ -111,9 +111,10 @@ def _metrics(track, truth, depth, defined=None):
 
 def run_job(job: tuple) -> list[dict]:
     """All methods × conditions on one insertion ``(model, case, sigma, rep[, quick])``;
-    result rows. Top level and picklable, for :func:`needlenav.bench.backends.run_jobs`."""
-    from . import faults, five_dof
-    from .models import get_model, make_filter
+    result rows. Top level and picklable, for :func:`needlenav.jobs.runner.run_jobs`."""
+    from ...estimation.filters import monitoring as faults
+    from ...estimation.needles import five_dof
+    from ...estimation.registry import get_model, make_filter
 
     model_name, case, sigma, rep = job[:4]
     quick = bool(job[4]) if len(job) > 4 else False
@@ -178,7 +179,7 @@ def run_comparison(quick: bool = False, backend: str = "serial", workers: int | 
                    progress=None, done: list[dict] | None = None, on_rows=None) -> list[dict]:
     """Rows of every job (skipping those already in ``done``); ``on_rows(rows)`` after each job
     (for resumable logs)."""
-    from ..bench.backends import run_jobs
+    from ...jobs.runner import run_jobs
 
     have = {(r["model"], r["case"], float(r["sigma_mm"]), int(r["repetition"])) for r in (done or [])}
     todo = [j + (quick,) for j in jobs(quick) if j not in have]
@@ -361,7 +362,7 @@ def bench_section(out_dir, quick: bool = False, progress=None, backend: str | No
     """Run (or resume) the comparison into ``out_dir`` (``comparison_jobs.jsonl``,
     ``comparison.csv``, ``comparison.json``); returns ``(markdown, results_rows, summary)``
     — the section for report.md, the UKF/PF rows for results.csv and their summary.json
-    entries. The hook :func:`needlenav.bench.estimation.run_estimation_bench` calls.
+    entries. The hook :func:`needlenav.bench.estimation.fig45.run_estimation_bench` calls.
     ``backend`` defaults to ``process`` for the full study, ``serial`` for ``quick``."""
     if backend is None:
         backend = "serial" if quick else "process"
@@ -369,7 +370,7 @@ def bench_section(out_dir, quick: bool = False, progress=None, backend: str | No
     import os
     from pathlib import Path
 
-    from ..io.atomic import write_json
+    from ...io.atomic import write_json
 
     out = Path(out_dir)
     log_path = out / "comparison_jobs.jsonl"

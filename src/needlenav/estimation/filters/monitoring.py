@@ -51,8 +51,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-from ..errors import BadInputError
-from ..io.insertion_log import InsertionLog
+from ...errors import BadInputError
+from ..data import InsertionLog
 
 DEFAULT_P_FALSE = 1e-3
 

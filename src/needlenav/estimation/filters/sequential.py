@@ -40,18 +40,23 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..errors import BadInputError
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
-from . import faults
-from . import five_dof as fd
-from . import pbn4_model as pm
-from . import spbn_model as sm
+from ...errors import BadInputError
+from ..data import EstimationParams, InsertionLog, PoseTrack
+from ..needles import five_dof as fd
+from ..needles.pbn4 import model as pm
+from ..needles.spbn import model as sm
+from . import monitoring as faults
 from .kalman import predict_step, update_step
-from .particle_filter import (effective_sample_size, gaussian_loglik_update, kernel_bandwidth,
-                              matrix_sqrt, normalise_log_weights, systematic_resample,
-                              weighted_moments, wrap_columns)
+from .particle import (
+    effective_sample_size,
+    gaussian_loglik_update,
+    kernel_bandwidth,
+    matrix_sqrt,
+    normalise_log_weights,
+    systematic_resample,
+    weighted_moments,
+    wrap_columns,
+)
 from .ukf import predict_from_sigma, sigma_points, sigma_weights, update_from_sigma, weighted_mean
 
 #: particles per model: the four-segment model's measurement kernel costs ~20 us per state
@@ -239,7 +244,7 @@ class SpbnAdapter:
     n_seg = 2
 
     def __init__(self, params: EstimationParams, direction_std_deg: float = fd.DEFAULT_DIRECTION_STD_DEG):
-        from .spbn_ekf import SpbnEKF
+        from ..needles.spbn.ekf import SpbnEKF
 
         self.cfg = SpbnEKF(params)
         self.params = params
@@ -254,7 +259,7 @@ class SpbnAdapter:
         self.var_u = math.radians(direction_std_deg) ** 2
 
     def prepare(self, log: InsertionLog) -> _Prepared:
-        from .spbn_ekf import follow_lag
+        from ..needles.spbn.ekf import follow_lag
 
         ds, dd, dt, z, valid, x0 = self.cfg.inputs(log)
         self.ds, self.dd, self.dt = ds, dd, dt
@@ -315,7 +320,7 @@ class SpbnAdapter:
         return G, r_c
 
     def to_track(self, t, xs, stds, extras) -> PoseTrack:
-        from .spbn_ekf import states_to_track
+        from ..needles.spbn.ekf import states_to_track
 
         return states_to_track(t, xs, self.eps, self.params.insertion_frame, stds, extras)
 
@@ -328,7 +333,7 @@ class Pbn4Adapter:
     n_seg = 4
 
     def __init__(self, params: EstimationParams, direction_std_deg: float = fd.DEFAULT_DIRECTION_STD_DEG):
-        from . import pbn4_ekf
+        from ..needles.pbn4 import ekf as pbn4_ekf
 
         self.cfg = pbn4_ekf.make_ekf(params) if hasattr(pbn4_ekf, "make_ekf") else pbn4_ekf.Pbn4EKF(params)
         self.params = params
@@ -397,7 +402,7 @@ class Pbn4Adapter:
         return None
 
     def to_track(self, t, xs, stds, extras) -> PoseTrack:
-        from .pbn4_ekf import states_to_track
+        from ..needles.pbn4.ekf import states_to_track
 
         return states_to_track(t, xs, self.cfg.needle, self.params.insertion_frame, stds, extras)
 

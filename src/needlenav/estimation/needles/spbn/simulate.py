@@ -30,13 +30,11 @@ import math
 
 import numpy as np
 
-from ..errors import BadInputError
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
-from . import spbn_model as sm
-from .spbn_ekf import DEFAULT_QP, states_to_track
-from .torsion import TorsionParams, simulate_torsion
+from ....errors import BadInputError
+from ...data import EstimationParams, InsertionLog, PoseTrack
+from ..torsion import TorsionParams, simulate_torsion
+from . import model as sm
+from .ekf import DEFAULT_QP, states_to_track
 
 PROFILES = ("p1", "p2", "p3", "p4")
 K1_NOMINAL = 1.85e-4
@@ -93,14 +91,14 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
                   torsion: TorsionParams = TorsionParams(), rate_hz: float = 10.0,
                   length_mm: float = 110.0, v1_mm_s: float = 1.0, substeps: int = 10,
                   insertion_frame=None, drop_fraction: float = 0.0, k1: float | None = None):
-    """One simulated insertion; returns a :class:`needlenav.estimation.models.Simulation`.
+    """One simulated insertion; returns a :class:`needlenav.estimation.registry.Simulation`.
 
     ``insertion_frame`` ndarray(4, 4) M (tracker -> insertion; default identity): the log
     and the truth are written in the tracker frame p_tr = M^-1 p_ins. ``drop_fraction``
     removes that share of sensor samples at random (missing cells). ``k1`` overrides the
     profile's steering coefficient.
     """
-    from .models import Simulation
+    from ...data import Simulation
 
     if profile not in PROFILES:
         raise BadInputError(f"--profile: unknown spbn profile {profile!r} (known: {', '.join(PROFILES)})")

@@ -27,37 +27,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
-import numpy as np
-
 from ..errors import BadInputError
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
+from .data import EstimationParams, GeometricResult, InsertionLog, PoseTrack, Simulation
 
 FILTER_NAMES = ("ekf", "ukf", "pf")
 
 
 class PoseFilter(Protocol):
     def run(self, log: InsertionLog) -> PoseTrack: ...
-
-
-@dataclass(frozen=True)
-class Simulation:
-    """A simulated insertion: the log a tracker would give, the truth, and the parameters
-    that reproduce it (``params.simulation`` holds the simulator's own settings)."""
-
-    log: InsertionLog
-    truth: PoseTrack
-    params: EstimationParams
-
-
-@dataclass(frozen=True)
-class GeometricResult:
-    """The geometric baseline's poses: ``track`` (tracker frame, NaN where undefined) and
-    ``defined`` ndarray(T, N) bool (False where the method cannot define a pose)."""
-
-    track: PoseTrack
-    defined: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -71,17 +48,17 @@ class ModelEntry:
 
 
 def _spbn_simulate(profile: str, sigma_mm: float, seed: int) -> Simulation:
-    from .spbn_simulate import simulate_spbn
+    from .needles.spbn.simulate import simulate_spbn
     return simulate_spbn(profile, sigma_mm, seed)
 
 
 def _spbn_geometric(log: InsertionLog, params: EstimationParams) -> GeometricResult:
-    from .spbn_geometric import run_geometric_spbn
+    from .needles.spbn.geometric import run_geometric_spbn
     return run_geometric_spbn(log, params)
 
 
 def _spbn_ekf(params: EstimationParams, seed: int = 0) -> PoseFilter:
-    from .spbn_ekf import SpbnEKF
+    from .needles.spbn.ekf import SpbnEKF
     return SpbnEKF(params)
 
 
@@ -100,17 +77,17 @@ FILTERS: dict[tuple[str, str], Callable[[EstimationParams, int], PoseFilter]] = 
 
 # --- four-segment PBN (pbn4_*.py; issue 6) -------------------------------------------------
 def _pbn4_simulate(profile: str, sigma_mm: float, seed: int) -> Simulation:
-    from .pbn4_simulate import simulate
+    from .needles.pbn4.simulate import simulate
     return simulate(profile, sigma_mm, seed)
 
 
 def _pbn4_geometric(log: InsertionLog, params: EstimationParams) -> GeometricResult:
-    from .pbn4_geometric import run_geometric_pbn4
+    from .needles.pbn4.geometric import run_geometric_pbn4
     return run_geometric_pbn4(log, params)
 
 
 def _pbn4_ekf(params: EstimationParams, seed: int = 0) -> PoseFilter:
-    from .pbn4_ekf import make_ekf
+    from .needles.pbn4.ekf import make_ekf
     return make_ekf(params)
 
 
@@ -128,18 +105,18 @@ FILTERS[("pbn4", "ekf")] = _pbn4_ekf
 # the models' EKFs made 5-DoF aware (a log with s{i}_ux.. goes through the gated sequential
 # EKF on the same model) with the confidence columns of estimation/faults.py.
 def _ukf(params: EstimationParams, seed: int = 0) -> PoseFilter:
-    from .pose_filters import PoseUKF
+    from .filters.sequential import PoseUKF
     return PoseUKF(params, seed)
 
 
 def _pf(params: EstimationParams, seed: int = 0) -> PoseFilter:
-    from .pose_filters import PosePF
+    from .filters.sequential import PosePF
     return PosePF(params, seed)
 
 
 def _direction_aware(make_ekf):
     def make(params: EstimationParams, seed: int = 0) -> PoseFilter:
-        from .pose_filters import DirectionAwareEKF
+        from .filters.sequential import DirectionAwareEKF
         return DirectionAwareEKF(make_ekf(params, seed), params, seed)
     return make
 

@@ -46,8 +46,8 @@ import math
 import numpy as np
 from numba import njit
 
-from . import pbn4_model as pm
-from . import spbn_model as sm
+from .pbn4 import model as pm
+from .spbn import model as sm
 
 DEFAULT_DIRECTION_STD_DEG = 0.5
 

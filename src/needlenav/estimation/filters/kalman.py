@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from ..errors import NeedlenavError
+from ...errors import NeedlenavError
 
 TWO_PI = 2.0 * np.pi
 

@@ -19,7 +19,7 @@ excursion is indistinguishable from a sideways shift of the needle; only the lum
 (0.6 mm) is left — that is the thesis's slow convergence. :func:`fix_ablation` runs the
 filter with the parts of the fix switched on one by one.
 
-Run ``python -m needlenav.estimation.pbn4_observability`` for the tables in
+Run ``python -m needlenav.estimation.needles.pbn4.observability`` for the tables in
 docs/estimation_pbn4.md.
 """
 
@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from . import pbn4_model as pm
+from . import model as pm
 
 POSE = [pm.IY, pm.IZ, pm.ITH, pm.IPS]
 ROLLS = list(range(pm.IPHI, pm.IPHI + 4))
@@ -76,7 +76,7 @@ def roll_information(states: np.ndarray, needle: pm.Pbn4Needle, sigma: float) ->
 
 def information_table(profile: str = "planar-c", sigma: float = 0.14, depths=(0, 10, 30, 60, 100)) -> list[dict]:
     """Rows of :func:`roll_information` on the true states of a simulated insertion."""
-    from .pbn4_simulate import simulate_pbn4
+    from .simulate import simulate_pbn4
 
     sim = simulate_pbn4(profile, sigma, 0)
     info = roll_information(sim.truth.states, sim.needle, sigma)
@@ -106,9 +106,9 @@ ABLATION = (
 def fix_ablation(profiles=("planar-c", "planar-s", "helix", "helix-tight", "paired"), sigma: float = 0.14,
                  seeds=(0, 1), initial_roll_deg: float = 30.0) -> list[dict]:
     """Roll p95 (after 10 mm) and convergence length per configuration of :data:`ABLATION`."""
-    from . import metrics
-    from .pbn4_ekf import Pbn4EKF
-    from .pbn4_simulate import simulate
+    from ... import metrics
+    from .ekf import Pbn4EKF
+    from .simulate import simulate
 
     out = []
     for name, cfg in ABLATION:

@@ -5,7 +5,7 @@ seed) or an in-memory list of (params, log). Speed comes from doing the expensiv
 once: the numba kernels compile (or load from the cache) once per process, one filter
 object is built per distinct parameter set and reused for every log that shares it, and
 with ``backend="process"`` the jobs are spread over worker processes (spawned; each warms
-up once) through :func:`needlenav.bench.backends.run_jobs`. Results do not depend on the
+up once) through :func:`needlenav.jobs.runner.run_jobs`. Results do not depend on the
 backend: each job carries its own seed.
 
 :func:`study_jobs` builds the jobs of a folder of insertions (every sub-folder holding a
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import BadInputError
+from ...errors import BadInputError
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,8 @@ _FILTER_CACHE: dict = {}
 
 def _filter_for(params_path: str, name: str, seed: int):
     """One filter object per (params file, its mtime, filter, seed) per process."""
-    from ..io.params import read_params
-    from .models import make_filter
+    from ...estimation.registry import make_filter
+    from ...io.params import read_params
 
     key = (params_path, os.path.getmtime(params_path), name, seed)
     if key not in _FILTER_CACHE:
@@ -65,9 +65,9 @@ def _filter_for(params_path: str, name: str, seed: int):
 
 def run_estimate_job(job: EstimateJob) -> JobResult:
     """Filter one log into its EST.csv; never raises for bad input (the result says why)."""
-    from ..io.estimate_csv import write_track
-    from ..io.insertion_log import read_insertion_log
-    from .models import get_model
+    from ...estimation.registry import get_model
+    from ...io.estimate_csv import write_track
+    from ...io.insertion_log import read_insertion_log
 
     try:
         params, filt = _filter_for(job.params_path, job.filter, job.seed)
@@ -102,7 +102,7 @@ def study_jobs(root, filter: str = "ekf", seed: int = 0, out_name: str = "est.cs
 
 def run_study(jobs, backend: str = "serial", workers: int | None = None, progress=None) -> list[JobResult]:
     """Run every job; results in the order of ``jobs`` whatever the backend."""
-    from ..bench.backends import run_jobs
+    from ...jobs.runner import run_jobs
 
     jobs = list(jobs)
     order = {id(j): i for i, j in enumerate(jobs)}
@@ -122,7 +122,7 @@ def run_study(jobs, backend: str = "serial", workers: int | None = None, progres
 
 def run_many(params, logs, filter: str = "ekf", seed: int = 0) -> list:
     """In-process batch: one filter for ``params`` run over every log; list of PoseTrack."""
-    from .models import make_filter
+    from ...estimation.registry import make_filter
 
     filt = make_filter(params, filter, seed)
     return [filt.run(log) for log in logs]

@@ -25,7 +25,7 @@ The Fig. 4.5 table pools every sample of every run per sigma (per-run samples ar
 share of failed runs and ``failure_rate_pooled`` the share over all runs; ``by_sigma``
 adds the same per sigma.
 
-Four-segment needle: if ``needlenav.bench.estimation_pbn4`` exists, its
+Four-segment needle: if ``needlenav.bench.estimation.pbn4`` exists, its
 ``run_pbn4_section(out_dir, quick, progress) -> str`` runs after the sPBN study and its
 markdown is appended to report.md (the extension point for the pbn4 table).
 
@@ -44,8 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import BadInputError
-from ..io.atomic import atomic_path, write_csv, write_json, write_text
+from ...errors import BadInputError
+from ...io.atomic import atomic_path, write_csv, write_json, write_text
 
 CASES = ("p1", "p2", "p3", "p4")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
@@ -89,9 +89,9 @@ def _finite(v):
 
 def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict]:
     """Both methods on one simulated insertion; returns their result rows."""
-    from ..estimation import metrics
-    from ..estimation.models import get_model, make_filter
-    from ..estimation.spbn_simulate import K1_NOMINAL
+    from ...estimation import metrics
+    from ...estimation.needles.spbn.simulate import K1_NOMINAL
+    from ...estimation.registry import get_model, make_filter
 
     model = get_model("spbn")
     sim = model.simulate(case, sigma, _seed(case, sigma, rep))
@@ -229,23 +229,23 @@ def run_estimation_bench(out_dir, quick: bool = False, progress=None) -> None:
 
 
 def _filter_comparison(out: Path, quick: bool, progress):
-    """EKF vs UKF vs PF vs geometric (issue 7, ``needlenav.estimation.comparison``):
+    """EKF vs UKF vs PF vs geometric (issue 7, ``needlenav.bench.estimation.filters``):
     (markdown, UKF/PF rows for results.csv, their summary.json entries); resumable."""
-    from ..estimation.comparison import bench_section
+    from .filters import bench_section
 
     return bench_section(out, quick, progress)
 
 
 def _four_segment_section(out: Path, quick: bool, progress) -> str:
-    """The four-segment table, if its module exists: ``needlenav.bench.estimation_pbn4``
+    """The four-segment table, if its module exists: ``needlenav.bench.estimation.pbn4``
     with ``run_pbn4_section(out_dir, quick, progress) -> str`` (markdown appended to
     report.md; it writes its own files under out_dir, resumably)."""
     import importlib
 
     try:
-        mod = importlib.import_module("needlenav.bench.estimation_pbn4")
+        mod = importlib.import_module("needlenav.bench.estimation.pbn4")
     except ModuleNotFoundError as exc:
-        if exc.name != "needlenav.bench.estimation_pbn4":
+        if exc.name != "needlenav.bench.estimation.pbn4":
             raise
         return ""
     return mod.run_pbn4_section(out, quick, progress)

@@ -50,7 +50,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from ..errors import NeedlenavError
+from ...errors import NeedlenavError
 from .kalman import present_rows, wrap_angle
 
 PD_FLOOR = 1e-12

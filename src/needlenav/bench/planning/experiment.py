@@ -43,10 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import BadInputError, NoFeasiblePathError
-from ..io.atomic import atomic_path, write_json, write_text
-from . import stats
-from .backends import run_jobs
+from ...errors import BadInputError, NoFeasiblePathError
+from ...io.atomic import atomic_path, write_json, write_text
+from ...jobs.runner import run_jobs
+from .. import stats
 
 METHODS = ("ksv", "ellipsoidal", "rg-rrt", "astar", "ompl-rrtstar", "ompl-bitstar",
            "ompl-informed-rrtstar", "ompl-vana")
@@ -107,7 +107,7 @@ _SCENES: dict = {}  # per-process cache of loaded scenes (read-only; never chang
 def _scene(spec: dict | None):
     key = json.dumps(spec, sort_keys=True)
     if key not in _SCENES:
-        from ..scene.loading import load_scene
+        from ...scene.loading import load_scene
 
         _SCENES[key] = load_scene(builtin="mni") if spec is None else load_scene(
             obstacles=spec["obstacles"], brain=spec.get("brain"))
@@ -116,15 +116,15 @@ def _scene(spec: dict | None):
 
 def run_job(job: dict) -> dict:
     """Run one job (a plain dict, picklable); return its record (a plain dict)."""
-    from ..planning.base import NeedleSpec, PlanningProblem, get_planner
-    from ..planning.metrics import path_metrics
-    from ..planning.verify import verify_path
+    from ...planning.metrics import path_metrics
+    from ...planning.problem import NeedleSpec, PlanningProblem, get_planner
+    from ...planning.verify import verify_path
 
     scene = _scene(job["scene"])
     problem = PlanningProblem(scene, np.asarray(job["entry"], float), np.asarray(job["target"], float), NeedleSpec())
     options = dict(job.get("options") or {})
     if job["kind"] == "first":
-        from ..planning.rrt_star import RRTStarParams
+        from ...planning.rrt_star import RRTStarParams
 
         options["rrt"] = RRTStarParams(max_solutions=1)
     planner = get_planner(job["method"], **options)
@@ -177,8 +177,8 @@ def available_methods(methods) -> list[str]:
 
 def make_jobs(config: BenchConfig, scene, queries: list[dict]) -> tuple[list[dict], dict]:
     """All jobs of a run and the entry points per query (``{name: ndarray(N,3)}``)."""
-    from ..planning.base import NeedleSpec
-    from ..scene.entry import entry_points
+    from ...planning.problem import NeedleSpec
+    from ...scene.entry import entry_points
 
     needle = NeedleSpec()
     methods = available_methods(config.methods)
@@ -265,7 +265,7 @@ def run_planning_bench(out_dir, quick: bool = False, backend: str = "process", s
     if config.query_list is not None:
         queries = [dict(q) for q in config.query_list]
     else:
-        from ..scene.mni import mni_queries
+        from ...scene.mni import mni_queries
 
         queries = mni_queries()
     queries = queries[: config.queries]

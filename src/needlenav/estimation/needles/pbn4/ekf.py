@@ -1,6 +1,6 @@
 """The 15-state EKF of the four-segment PBN (thesis §4.2.2, eqs. 4.33-4.39), with a roll fix.
 
-Filter (model in :mod:`needlenav.estimation.pbn4_model`):
+Filter (model in :mod:`needlenav.estimation.needles.pbn4.model`):
 
 * state (4.33) x = [x, y, z, theta, psi, phi_1..4, delta_V, delta_H, delta_t1..4];
 * prediction (4.34)-(4.37) with the inputs of each row (4.35): v1 dt = l_r(k+1) - l_r(k),
@@ -12,7 +12,7 @@ Filter (model in :mod:`needlenav.estimation.pbn4_model`):
   prediction only; estimates are mapped back (p_tr = M^-1 p_ins, R_tr = Rm^T R_ins).
 
 Why roll converges slowly, and the fix (details and numbers in docs/estimation_pbn4.md,
-analysis code in :mod:`needlenav.estimation.pbn4_observability`)
+analysis code in :mod:`needlenav.estimation.needles.pbn4.observability`)
 ---------------------------------------------------------------------------------------
 Roll enters h only through ``R_x(phi_i)``: d q_i / d phi_i = e_x x q_i, whose size is the
 sensor's distance rho_i from the insertion axis. Two things make rho_i:
@@ -57,8 +57,8 @@ Fix, in four parts, each derived from that analysis (none fitted to a test inser
 thesis's filter as written, the baseline of the benchmark.
 
 Speed: the whole loop is one numba-compiled function on the compiled steps of
-:mod:`needlenav.estimation.kalman`; :func:`run_reference` runs the same model through the
-readable :class:`~needlenav.estimation.kalman.ExtendedKalmanFilter` (tests compare them).
+:mod:`needlenav.estimation.filters.kalman`; :func:`run_reference` runs the same model through the
+readable :class:`~needlenav.estimation.filters.kalman.ExtendedKalmanFilter` (tests compare them).
 """
 
 from __future__ import annotations
@@ -69,12 +69,10 @@ import time
 import numpy as np
 from numba import njit
 
-from ..errors import BadInputError
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
-from . import pbn4_model as pm
-from .kalman import ExtendedKalmanFilter, predict_step, update_step
+from ....errors import BadInputError
+from ...data import EstimationParams, InsertionLog, PoseTrack
+from ...filters.kalman import ExtendedKalmanFilter, predict_step, update_step
+from . import model as pm
 
 #: process variances (mm^2, rad^2) per 0.1 mm of insertion (ADVANCE_REF_MM; one sample of the
 #: thesis's protocol), set from the physics (module docstring):

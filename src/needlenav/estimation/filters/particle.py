@@ -37,7 +37,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from ..errors import NeedlenavError
+from ...errors import NeedlenavError
 from .kalman import present_rows, wrap_angle
 from .ukf import cholesky_lower, deviations, repair_pd, weighted_mean
 

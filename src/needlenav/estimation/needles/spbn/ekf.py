@@ -36,8 +36,8 @@ inform both torsions: on the simulated protocol at sigma = 0.28 mm the roll erro
 drops from ~8 deg (no coupling) to ~3 deg.
 
 Speed: the whole filter loop is one numba-compiled function (``_run``) built on the
-generic compiled steps of :mod:`needlenav.estimation.kalman`; the readable Python
-:class:`~needlenav.estimation.kalman.ExtendedKalmanFilter` runs the same model in
+generic compiled steps of :mod:`needlenav.estimation.filters.kalman`; the readable Python
+:class:`~needlenav.estimation.filters.kalman.ExtendedKalmanFilter` runs the same model in
 :func:`run_reference` (tests check both agree).
 """
 
@@ -49,12 +49,10 @@ import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation
 
-from ..errors import BadInputError
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
-from . import spbn_model as sm
-from .kalman import ExtendedKalmanFilter, predict_step, update_step
+from ....errors import BadInputError
+from ...data import EstimationParams, InsertionLog, PoseTrack
+from ...filters.kalman import ExtendedKalmanFilter, predict_step, update_step
+from . import model as sm
 
 DEFAULT_QP = np.array([1e-6, 1e-6, 1e-8, 1e-8, 1e-13,
                        1e-8, 1e-8, 1e-9,

@@ -32,10 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..io.estimate_csv import PoseTrack
-from ..io.insertion_log import InsertionLog
-from ..io.params import EstimationParams
-from .pbn4_model import N_SEG, rotation_to_quaternion
+from ...data import EstimationParams, InsertionLog, PoseTrack
+from .model import N_SEG, rotation_to_quaternion
 
 WINDOW_MM = 12.5
 PAIR_TOL_MM = 2.5   # one needle diameter
@@ -134,7 +132,7 @@ def geometric_poses(sensors: np.ndarray, valid: np.ndarray, depth: np.ndarray, o
 
 def run_geometric_pbn4(log: InsertionLog, params: EstimationParams):
     """The registry's ``run_geometric`` for "pbn4": a :class:`GeometricResult` (tracker frame)."""
-    from .models import GeometricResult
+    from ...data import GeometricResult
 
     M = np.asarray(params.insertion_frame, dtype=float)
     Rm, tm = M[:3, :3], M[:3, 3]
@@ -151,7 +149,7 @@ def run_geometric_pbn4(log: InsertionLog, params: EstimationParams):
         R_tr = np.einsum("ji,tjk->tik", Rm, rot[defined])
         q = rotation_to_quaternion(R_tr)
         quat[defined] = q[:, None, :]
-        from .metrics import euler_angles_deg
+        from ...metrics import euler_angles_deg
         roll[defined] = euler_angles_deg(rotation_to_quaternion(rot[defined]))[:, None, 0]
     track = PoseTrack(t=log.t, position=pos_tr, quaternion=quat, roll_deg=roll,
                       pos_std_mm=np.full((T, N_SEG), np.nan),

@@ -1,0 +1,1 @@
+"""needlenav.bench.estimation"""

@@ -1,0 +1,1 @@
+"""needlenav.estimation.needles.pbn4"""
