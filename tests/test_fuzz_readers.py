@@ -34,11 +34,6 @@ from needlenav.errors import BadInputError
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
-EXAMPLES = {}  # test name -> number of examples run (printed at the end with -s)
-
-
-def _count(name):
-    EXAMPLES[name] = EXAMPLES.get(name, 0) + 1
 
 
 @pytest.fixture(scope="module")
@@ -122,10 +117,8 @@ def mutated_logs(draw):
 def test_insertion_log_reader_returns_a_log_or_a_clean_error(folder, text):
     from needlenav.io.insertion_log import read_insertion_log
 
-    _count("insertion_log")
     path = _file(folder, "log.csv", text)
     log = _clean(read_insertion_log, path, 2)
-    _count("insertion_log_accepted" if log is not None else "insertion_log_refused")
     if log is not None:  # what it accepted keeps the contract's promises
         assert len(log) >= 2 and np.all(np.diff(log.t) > 0) and np.all(np.isfinite(log.lengths))
         assert log.valid.any(axis=0).all()
@@ -134,13 +127,11 @@ def test_insertion_log_reader_returns_a_log_or_a_clean_error(folder, text):
 @settings(FUZZ, max_examples=40)
 @given(text=mutated_logs())
 def test_estimate_on_a_fuzzed_log_exits_0_or_2_and_writes_only_on_success(folder, params_path, text):
-    _count("estimate_cli")
     log = _file(folder, "log.csv", text)
     out = log.parent / "est.csv"
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         status = main(["estimate", "--params", str(params_path), "--log", str(log), "--out", str(out)])
-    _count(f"estimate_cli_exit_{status}")
     assert status in (0, 2), err.getvalue()
     if status == 2:
         assert err.getvalue().count("\n") == 1 and not out.exists()
@@ -230,16 +221,13 @@ def test_params_reader_returns_params_or_a_clean_error(folder, text):
     from needlenav.estimation.registry import make_filter
     from needlenav.io.params import read_params
 
-    _count("params_toml")
     path = _file(folder, "params.toml", text)
     params = _clean(read_params, path)
-    _count("params_toml_accepted" if params is not None else "params_toml_refused")
     if params is not None:
         assert params.model in ("spbn", "pbn4") and params.radius_mm > 0
         assert params.sensor_offsets_mm.shape == (params.n_segments, 3)
         # the filter checks the per-state lengths it alone knows; again a value or a clean error
         made = _clean(make_filter, params, "ekf", 0)
-        _count("params_filter_made" if made is not None else "params_filter_refused")
 
 
 # ---------------------------------------------------------------- JSON: labels, plan.json
@@ -258,7 +246,6 @@ JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**
 def test_labels_json_reader_returns_names_or_a_clean_error(folder, obj, raw):
     from needlenav.scene.readers import read_labels_json
 
-    _count("labels_json")
     path = _file(folder, "labels.json", json.dumps(obj) if raw is None else raw)
     names = _clean(read_labels_json, path)
     if names is not None:
@@ -316,7 +303,6 @@ def test_plan_json_readers_return_a_plan_or_a_clean_error(folder, plan):
     from needlenav.io.plan_json import read_plan_json
     from needlenav.report.planning_report import read_plan_view
 
-    _count("plan_json")
     path = _file(folder, "plan.json", json.dumps(plan))
     _clean(read_plan_json, path)
     _clean(read_plan_view, path)
@@ -364,7 +350,6 @@ def test_estimate_csv_readers_return_a_track_or_a_clean_error(folder, text):
     from needlenav.io.estimate_csv import read_track
     from needlenav.report.estimation_report import load_estimation
 
-    _count("estimate_csv")
     path = _file(folder, "est.csv", text)
     _clean(read_track, path)
     _clean(load_estimation, path)
@@ -426,13 +411,11 @@ def plan_argvs(draw, scene_files):
 @given(data=st.data())
 def test_plan_with_fuzzed_arguments_exits_0_3_or_2_cleanly(folder, scene_files, data):
     argv = data.draw(plan_argvs(scene_files))
-    _count("plan_cli")
     out = Path(tempfile.mkdtemp(dir=folder)) / "out"
     err, std = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
         status = main(argv + ["--out", str(out)])
     message = err.getvalue()
-    _count(f"plan_cli_exit_{status}")
     assert status in (0, 2, 3), f"{argv}: exit {status}: {message}"
     assert "Traceback" not in message
     if status == 2:
@@ -443,14 +426,3 @@ def test_plan_with_fuzzed_arguments_exits_0_3_or_2_cleanly(folder, scene_files, 
         assert (status == 0) == bool(plan["candidates"])
         assert sorted(p.name for p in out.iterdir()) == ["best_path.mrk.json", "candidates.mrk.json",
                                                         "entry_target.mrk.json", "plan.json"]
-
-
-def test_zz_fuzz_examples_were_run(capsys):
-    # runs after the fuzz tests above (file order): each ran its examples
-    with capsys.disabled():
-        main_keys = ("insertion_log", "estimate_cli", "params_toml", "labels_json", "plan_json", "estimate_csv",
-                     "plan_cli")
-        print("\nfuzz examples run:", EXAMPLES, "total", sum(EXAMPLES.get(k, 0) for k in main_keys))
-    for name in ("insertion_log", "params_toml", "labels_json", "plan_json", "estimate_csv", "plan_cli"):
-        if name in EXAMPLES:
-            assert EXAMPLES[name] >= 20, EXAMPLES

@@ -26,6 +26,8 @@ A planner may fail (NoFeasiblePathError); it may not return a path that breaks a
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -38,7 +40,6 @@ N_SCENES = 40
 SEED = 20261214
 CLEARANCE_TOL_MM = 1e-6
 CURVATURE_TOL = 1e-3  # relative: finite differences and the curve's parametrisation
-STATS: dict = {"scenes": 0, "paths": {}, "failures": {}}
 
 PLANNERS = {
     "ksv": {},
@@ -185,29 +186,35 @@ REGRESSIONS = [146, 1250, 1748, 1814]
 INDICES = [index for index, _ in cases(N_SCENES)] + REGRESSIONS
 
 
-@pytest.mark.parametrize("index", INDICES)
-def test_every_returned_path_keeps_clearance_mask_and_curvature(index):
+@functools.lru_cache(maxsize=None)
+def planned(index: int) -> dict:
+    """Each planner's result on random scene ``index`` (None: no path, which is allowed).
+    Cached, so the per-scene test and the tally below plan each scene once, in any order."""
     scene, labels, brain, affine, needle, entry, target, seed = random_case(index)
-    STATS["scenes"] += 1
     problem = PlanningProblem(scene, entry, target, needle)
+    results = {}
     for name, options in PLANNERS.items():
         planner = get_planner(name, **options)
         try:
-            result = planner.plan(problem, np.random.default_rng(seed))
+            results[name] = planner.plan(problem, np.random.default_rng(seed))
         except NoFeasiblePathError:
-            STATS["failures"][name] = STATS["failures"].get(name, 0) + 1
-            continue
-        check_path(f"scene {index}: {name}", planner, result, labels, brain, affine, needle, entry, target)
-        STATS["paths"][name] = STATS["paths"].get(name, 0) + 1
+            results[name] = None
+    return results
 
 
-def test_zz_the_property_ran_on_random_scenes_and_checked_paths(capsys):
-    with capsys.disabled():
-        print(f"\nhard constraints: {STATS['scenes']} random scenes; paths checked {STATS['paths']}; "
-              f"no path (allowed) {STATS['failures']}")
-    if STATS["scenes"] == len(INDICES):  # the whole set ran (not a -k selection)
-        assert sum(STATS["paths"].values()) >= N_SCENES  # most queries have paths: the check was exercised
-        assert STATS["paths"].get("ksv", 0) >= N_SCENES // 3
+@pytest.mark.parametrize("index", INDICES)
+def test_every_returned_path_keeps_clearance_mask_and_curvature(index):
+    scene, labels, brain, affine, needle, entry, target, seed = random_case(index)
+    for name, result in planned(index).items():
+        if result is not None:
+            check_path(f"scene {index}: {name}", get_planner(name, **PLANNERS[name]), result, labels, brain,
+                       affine, needle, entry, target)
+
+
+def test_most_random_scenes_have_paths_so_the_property_is_exercised():
+    paths = {name: sum(planned(i)[name] is not None for i in INDICES) for name in PLANNERS}
+    assert sum(paths.values()) >= len(INDICES), paths
+    assert paths["ksv"] >= len(INDICES) // 3, paths
 
 
 def test_the_verifier_here_catches_what_it_must():

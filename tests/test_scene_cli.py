@@ -1,6 +1,5 @@
 """``needlenav scene mni`` output, and bad scene input through the command line (exit 2)."""
 
-import importlib.util
 import json
 
 import nibabel as nib
@@ -122,8 +121,6 @@ CASES = ["missing", "not-an-image", "truncated", "2d", "4d", "float", "voxel-siz
 
 @pytest.mark.parametrize("case", CASES)
 def test_bad_obstacles_through_plan_exit_2_and_write_nothing(tmp_path, capsys, case):
-    if importlib.util.find_spec("needlenav.commands.plan") is None:
-        pytest.skip("the plan command is not part of this checkout yet")
     inputs = tmp_path / "inputs"
     inputs.mkdir()
     path, message = _bad_files(inputs)[case]
@@ -145,8 +142,6 @@ def test_bad_obstacles_through_plan_exit_2_and_write_nothing(tmp_path, capsys, c
     ],
 )
 def test_bad_entry_through_plan_exits_2_and_writes_nothing(tmp_path, capsys, entry, message):
-    if importlib.util.find_spec("needlenav.commands.plan") is None:
-        pytest.skip("the plan command is not part of this checkout yet")
     shape = (40, 40, 40)
     ijk = np.indices(shape).transpose(1, 2, 3, 0)
     r = np.linalg.norm(ijk - 19.5, axis=-1)

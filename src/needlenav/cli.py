@@ -1,8 +1,9 @@
 """The ``needlenav`` command: parsing, progress, exit codes — nothing else.
 
 Each subcommand lives in its own module ``needlenav.commands.<name>`` and provides
-``register(subparsers)``, which adds its parser and sets ``func(args) -> int``; the
-modules are found by listing the package, so adding a command touches no other file.
+``register(subparsers)``, which adds its parser and sets ``func(args) -> int``. The
+commands are the explicit list :data:`COMMANDS` below (in ``--help`` order): a reader sees
+every command here, and a stray module in ``commands/`` is never picked up by accident.
 
 Exit status: 0 success, 2 bad input (one line on stderr, nothing written), other codes
 as each command documents (``plan``: 3 when no feasible path exists).
@@ -11,17 +12,18 @@ as each command documents (``plan``: 3 when no feasible path exists).
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
-import pkgutil
 import re
 import sys
 
 from . import __version__
+from .commands import bench, estimate, plan, report, scene, simulate
 from .errors import BadInputError, NeedlenavError
 
-EXIT_OK = 0
 EXIT_BAD_INPUT = 2
+
+#: the subcommands, in ``--help`` order
+COMMANDS = (scene, plan, simulate, estimate, report, bench)
 
 # A token such as "-38.5,21,57" is a value, not an option: argparse only knows plain
 # negative numbers, so coordinate lists beginning with '-' would be rejected.
@@ -61,13 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"needlenav {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
-    from . import commands
-
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"needlenav.commands.{info.name}")
-        module.register(subparsers)
+    for command in COMMANDS:
+        command.register(subparsers)
     return parser
 
 
