@@ -7,9 +7,10 @@ one. Pinned to one CPU (``sched_setaffinity``) with single-threaded BLAS/numba; 
 compilation is excluded (one warm-up run); the best of ``--repeat`` runs is reported (the
 machine is shared — the best run is the least disturbed one).
 
-Two figures per filter: ``loop`` — the filter's own loop as it measures it
-(``steps_per_s``), and ``run`` — the whole ``run(log)`` including conversion of the states to
-tip poses and quaternions (what ``needlenav estimate`` pays). Then a per-call breakdown of
+Two figures per filter, both timed here (filters do not time themselves): ``loop`` — the
+filter loop alone (``run_states``; for ``ekf`` its model EKF's, without the monitoring), and
+``run`` — the whole ``run(log)`` including conversion of the states to tip poses and
+quaternions (what ``needlenav estimate`` pays). Then a per-call breakdown of
 the model kernels the EKFs call each step, to show where the time goes.
 """
 
@@ -44,7 +45,6 @@ def _best(fn, repeat):
 
 
 def bench_filters(repeat: int = 5) -> dict:
-    from needlenav.estimation.filters.sequential import GatedEKF
     from needlenav.estimation.registry import get_model, make_filter
 
     cases = {"spbn": ("p1", 0.14), "pbn4": ("helix", 0.14)}
@@ -53,23 +53,16 @@ def bench_filters(repeat: int = 5) -> dict:
         sim = get_model(model).simulate(profile, sigma, 0)
         T = len(sim.log)
         out[model] = {"rows": T}
-        entries = [("ekf", lambda: make_filter(sim.params, "ekf")),
-                   ("ekf-gated-seq", lambda: GatedEKF(sim.params)),
-                   ("ukf", lambda: make_filter(sim.params, "ukf")),
-                   ("pf", lambda: make_filter(sim.params, "pf", 0))]
-        for name, make in entries:
-            f = make()
+        for name in ("ekf", "ekf-gated", "ukf", "pf"):
+            f = make_filter(sim.params, name, 0)
             f.run(sim.log)  # compile / cache load
+            loop = f.inner.run_states if name == "ekf" else f.run_states
             reps = repeat if name != "pf" else max(1, repeat // 3)
-            loops = []
-
-            def once():
-                f.run(sim.log)
-                loops.append(float(getattr(f, "steps_per_s", float("nan"))))
-
-            wall = _best(once, reps)
-            out[model][name] = {"loop_steps_per_s": max(loops), "run_steps_per_s": T / wall}
-            print(f"{model:5s} {name:14s} loop {max(loops):10.0f} steps/s   run {T / wall:10.0f} steps/s", flush=True)
+            wall_loop = _best(lambda loop=loop, log=sim.log: loop(log), reps)
+            wall = _best(lambda f=f, log=sim.log: f.run(log), reps)
+            out[model][name] = {"loop_steps_per_s": T / wall_loop, "run_steps_per_s": T / wall}
+            print(f"{model:5s} {name:14s} loop {T / wall_loop:10.0f} steps/s   run {T / wall:10.0f} steps/s",
+                  flush=True)
     return out
 
 

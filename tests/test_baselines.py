@@ -4,12 +4,14 @@ import numpy as np
 import pytest
 
 from needlenav.errors import BadInputError, NoFeasiblePathError
-from needlenav.geometry.cardinal_spline import CardinalSpline, smooth_with_cardinal_spline
+from needlenav.geometry.cardinal_spline import CardinalSpline
 from needlenav.planning.planners.astar import AStarPlanner
 from needlenav.planning.planners.ellipsoidal import EllipsoidalPlanner, GrowingEllipsoid
 from needlenav.planning.planners.rg_rrt import RGRRTPlanner, arc_to, sample_arc
-from needlenav.planning.problem import NeedleSpec, PlanningProblem, get_planner
-from needlenav.planning.rrt_star import FreeSpace, TreeEvent
+from needlenav.planning.problem import NeedleSpec, PlanningProblem
+from needlenav.planning.registry import get_planner
+from needlenav.planning.rrt_star import TreeEvent
+from needlenav.planning.validity import FreeSpace
 from needlenav.planning.verify import verify_path
 from needlenav.scene import Scene, Volume
 
@@ -51,11 +53,11 @@ def test_cardinal_spline_passes_through_vertices_with_continuous_tangent():
 
 
 def test_cardinal_spline_of_collinear_points_is_straight_and_curvature_of_arc_is_close():
-    pts, kappa = smooth_with_cardinal_spline(np.array([[0, 0, 0], [5, 0, 0], [20, 0, 0.0]]))
+    pts, kappa = CardinalSpline.through(np.array([[0, 0, 0], [5, 0, 0], [20, 0, 0.0]])).evaluate()
     assert kappa.max() < 1e-9
     th = np.linspace(0, 0.8, 9)
     arc = np.c_[50 * np.cos(th), 50 * np.sin(th), 0 * th]
-    _, kappa = smooth_with_cardinal_spline(arc)
+    _, kappa = CardinalSpline.through(arc).evaluate()
     interior = kappa[len(kappa) // 4: 3 * len(kappa) // 4]
     assert np.allclose(interior, 1 / 50, rtol=0.05)
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from needlenav.bench import stats
-from needlenav.bench.planning.experiment import CSV_HEAD, run_planning_bench
+from needlenav.bench.planning import run_planning_bench
+from needlenav.bench.planning.tables import CSV_HEAD
 from needlenav.cli import main
 from needlenav.errors import BadInputError
 from needlenav.jobs.runner import run_jobs

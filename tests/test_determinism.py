@@ -70,7 +70,7 @@ BENCH_QUERIES = ({"name": "side", "entry": [27.0, 0.0, 1.0], "entry_radius_mm": 
 
 
 def _bench(scene, out: Path, backend: str) -> tuple[list[dict], dict]:
-    from needlenav.bench.planning.experiment import run_planning_bench
+    from needlenav.bench.planning import run_planning_bench
 
     run_planning_bench(out, quick=True, backend=backend, workers=2, methods=("ksv", "astar"),
                        scene={"obstacles": str(scene["obstacles"]), "brain": str(scene["brain"])},

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from _planning_scenes import ball_scene, problem
 
-from needlenav.planning import kernels as _eop_kernel
 from needlenav.planning.eop import (
     EOPParams,
     Evaluator,
@@ -14,7 +13,7 @@ from needlenav.planning.eop import (
     optimise_raw_path,
     optimise_raw_path_all,
 )
-from needlenav.planning.rrt_star import FreeSpace
+from needlenav.planning.validity import FreeSpace
 from needlenav.planning.verify import verify_path
 
 SCENE = ball_scene(60, balls=((30, 27, 30, 4),))
@@ -43,7 +42,6 @@ def test_rank_roulette_gives_the_best_sp_over_two_minus_sp_times_the_worst():
     assert np.allclose(_rank_probabilities(F, 1.0), 0.25)
 
 
-@pytest.mark.skipif(not _eop_kernel.HAVE_NUMBA, reason="numba not installed")
 def test_compiled_kernel_and_numpy_path_agree():
     problem_ = pb()
     free = FreeSpace(problem_, margin_mm=0.5)

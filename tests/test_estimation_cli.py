@@ -72,26 +72,68 @@ def test_bad_params_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_unknown_filter_is_bad_input(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["kalman", "EKF", "ekf-5dof", "ekf-thesis", ""])
+def test_unknown_filter_is_bad_input(tmp_path, capsys, name):
     sim = _simulate(tmp_path)
     out = tmp_path / "est.csv"
     assert main(["estimate", "--params", str(sim / "params.toml"), "--log", str(sim / "log.csv"),
-                 "--filter", "kalman", "--out", str(out)]) == 2
-    assert "unknown filter" in capsys.readouterr().err
+                 "--filter", name, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown filter" in err and "ekf-gated" in err and err.count("\n") == 1
     assert not out.exists()
 
 
 def test_known_filter_without_an_implementation_is_not_available_yet(tmp_path, capsys, monkeypatch):
-    from needlenav.estimation import registry as models
+    import dataclasses
+    from types import MappingProxyType
+
+    from needlenav.estimation import registry
 
     sim = _simulate(tmp_path)
     out = tmp_path / "est.csv"
-    table = {k: v for k, v in models.FILTERS.items() if k != ("spbn", "pf")}
-    monkeypatch.setattr(models, "FILTERS", table)
+    spbn = registry.MODELS["spbn"]
+    lacking = dataclasses.replace(spbn, filters={k: v for k, v in spbn.filters.items() if k != "pf"})
+    monkeypatch.setattr(registry, "MODELS", MappingProxyType({**registry.MODELS, "spbn": lacking}))
     assert main(["estimate", "--params", str(sim / "params.toml"), "--log", str(sim / "log.csv"),
                  "--filter", "pf", "--out", str(out)]) == 2
     assert "not available yet" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _with_axes(tmp_path, sim_dir):
+    """sim_dir's log with 5-DoF axis columns (the true tip axes, 0.5 deg noise) beside it."""
+    from needlenav.estimation.needles.five_dof import add_directions
+    from needlenav.io.insertion_log import read_insertion_log, write_insertion_log
+
+    log = read_insertion_log(sim_dir / "log.csv", 2)
+    path = tmp_path / "log5.csv"
+    write_insertion_log(path, add_directions(log, read_track(sim_dir / "truth.csv", truth=True), 0.5, 1))
+    return path
+
+
+def test_ekf_on_a_log_with_axes_says_in_one_line_that_they_are_not_used(tmp_path, capsys):
+    sim = _simulate(tmp_path, "--profile", "p3", "--seed", "2")
+    log5 = _with_axes(tmp_path, sim)
+    args = ["estimate", "--params", str(sim / "params.toml")]
+    capsys.readouterr()
+    assert main(args + ["--log", str(sim / "log.csv"), "--out", str(tmp_path / "plain.csv")]) == 0
+    assert capsys.readouterr().err == ""
+    assert main(args + ["--log", str(log5), "--out", str(tmp_path / "ekf5.csv")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not used" in err and "--filter ekf-gated" in err and str(log5) in err
+    # the axes really are not used: the same estimate as without them
+    assert (tmp_path / "ekf5.csv").read_bytes() == (tmp_path / "plain.csv").read_bytes()
+    for name in ("ekf-gated", "ukf"):
+        assert main(args + ["--log", str(log5), "--filter", name, "--out", str(tmp_path / f"{name}.csv")]) == 0
+        assert capsys.readouterr().err == ""
+    assert (tmp_path / "ekf-gated.csv").read_bytes() != (tmp_path / "plain.csv").read_bytes()
+
+
+def test_estimate_help_says_which_filters_use_the_axes(capsys):
+    with pytest.raises(SystemExit):
+        main(["estimate", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "ekf, ekf-gated, ukf, pf" in out and "ukf and pf also use the 5-DoF sensor axes" in out
 
 
 def test_simulate_help_lists_the_profiles(capsys):
@@ -104,14 +146,13 @@ def test_estimation_bench_quick_writes_contract_files_and_resumes(tmp_path, monk
     import csv
     import json
 
-    from needlenav.bench.estimation import fig45 as estimation
-    from needlenav.bench.estimation.fig45 import run_estimation_bench
+    from needlenav.bench.estimation import filters, pbn4, run_estimation_bench
     from needlenav.errors import BadInputError
 
     # the two-segment study only (the four-segment section has its own tests)
-    monkeypatch.setattr(estimation, "_four_segment_section", lambda out, quick, progress: "")
+    monkeypatch.setattr(pbn4, "run_pbn4_section", lambda out, quick, progress: "")
     # and without the filter comparison (tests/test_faults.py covers it)
-    monkeypatch.setattr(estimation, "_filter_comparison", lambda out, quick, progress: ("", [], {}))
+    monkeypatch.setattr(filters, "bench_section", lambda out, quick, progress: ("", [], {}))
 
     out = tmp_path / "bench"
     run_estimation_bench(out, quick=True)

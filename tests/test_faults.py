@@ -1,4 +1,5 @@
-"""EM faults: injection, gating that reports, frozen sensors, confidence flags, re-acquisition;
+"""EM faults: injection (bench.estimation.faults), gating that reports, frozen sensors,
+confidence flags, re-acquisition (estimation.filters.monitoring and the sequential filters);
 the covariance stays symmetric positive definite over 10^5 random steps; batch studies."""
 
 import dataclasses
@@ -7,9 +8,10 @@ import numpy as np
 import pytest
 from numba import njit
 
+from needlenav.bench.estimation import faults
 from needlenav.errors import BadInputError
 from needlenav.estimation import metrics
-from needlenav.estimation.filters import monitoring as faults
+from needlenav.estimation.filters import monitoring
 from needlenav.estimation.filters.kalman import predict_step, update_step
 from needlenav.estimation.filters.ukf import (
     cholesky_lower,
@@ -18,6 +20,7 @@ from needlenav.estimation.filters.ukf import (
     sigma_weights,
     update_from_sigma,
 )
+from needlenav.estimation.registry import make_filter
 
 
 def _sim(profile="p2", sigma=0.21, seed=51, length=50.0):
@@ -53,14 +56,12 @@ def test_dropouts_come_in_stretches_and_keep_the_first_row(which):
 def test_a_frozen_sensor_is_detected_and_a_still_needle_is_not():
     sim = _sim(length=30.0)
     log, mask = faults.inject_freeze(sim.log, 1, 100, 40)
-    np.testing.assert_array_equal(faults.detect_frozen(log), mask)
+    np.testing.assert_array_equal(monitoring.detect_frozen(log), mask)
     still = dataclasses.replace(log, lengths=np.zeros_like(log.lengths))  # encoders not moving
-    assert not faults.detect_frozen(still).any()
+    assert not monitoring.detect_frozen(still).any()
 
 
 def test_frozen_samples_are_dropped_and_counted_in_the_output():
-    from needlenav.estimation.registry import make_filter
-
     sim = _sim(length=30.0)
     log, mask = faults.inject_freeze(sim.log, 0, 120, 30)
     for kind in ("ekf", "ukf"):
@@ -76,10 +77,8 @@ def _roll_p95(sim, tr):
 
 
 def test_gated_ekf_keeps_its_roll_under_two_percent_5mm_outliers():
-    from needlenav.estimation.registry import make_filter
-
     sim = _sim("p4", 0.28, 52, 110.0)
-    gated = dataclasses.replace(sim.params, gate=float(faults.gate_threshold(6, 1e-3)))
+    gated = dataclasses.replace(sim.params, gate=float(monitoring.gate_threshold(6, 1e-3)))
     bad, mask = faults.inject_outliers(sim.log, 0.02, 5.0, 53)
     clean = _roll_p95(sim, make_filter(gated, "ekf").run(sim.log))
     tr = make_filter(gated, "ekf").run(bad)
@@ -89,33 +88,29 @@ def test_gated_ekf_keeps_its_roll_under_two_percent_5mm_outliers():
     assert np.all(tr.extras["rejected"][rows_out] > 0)
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind", ["ekf-gated", "ukf", "pf"])
 def test_per_sensor_gates_reject_outliers_and_keep_clean_samples(kind):
-    from needlenav.estimation.filters.sequential import make_pose_filter
-
     sim = _sim("p1", 0.14, 54, 40.0)
     bad, mask = faults.inject_outliers(sim.log, 0.05, 5.0, 55)
-    filt = make_pose_filter(sim.params, kind, 1)
+    filt = make_filter(sim.params, kind, 1)
     tr = filt.run(bad)
     assert tr.extras["rejected"].sum() >= 0.9 * mask.sum()
     assert tr.extras["rejected"].sum() <= mask.sum() + 0.01 * sim.log.valid.sum()
 
 
 def test_a_filter_that_loses_track_flags_it_and_reacquires():
-    from needlenav.estimation.filters.sequential import make_pose_filter
-
     sim = _sim("p1", 0.07, 56, 60.0)
     # the tracker frame jumps by 8 mm at row 300 (a coil knocked, a field distortion):
     # the gate rejects the new readings, then the filter must say so and re-acquire
     sensors = sim.log.sensors.copy()
     sensors[300:, :, 1] += 8.0
     log = dataclasses.replace(sim.log, sensors=sensors)
-    filt = make_pose_filter(sim.params, "ekf")
+    filt = make_filter(sim.params, "ekf-gated")
     tr = filt.run(log)
     low = tr.extras["low_confidence"].astype(bool)
     assert low[300:330].any() and not low[:290].any()
     # re-acquisition frees the position only: the steering coefficient and heading survive
-    xs, _, _ = make_pose_filter(sim.params, "ekf").run_states(log)
+    xs, _, _ = make_filter(sim.params, "ekf-gated").run_states(log)
     from needlenav.estimation.needles.spbn import model as sm
     k1_true = sim.params.simulation["k1_true"]
     assert abs(xs[-1, sm.IK1] / k1_true - 1.0) < 0.5
@@ -125,10 +120,8 @@ def test_a_filter_that_loses_track_flags_it_and_reacquires():
 
 
 def test_a_blind_stretch_is_flagged_low_confidence():
-    from needlenav.estimation.registry import make_filter
-
     sim = _sim("p2", 0.14, 57, 40.0)
-    log = faults.drop_samples(sim.log, np.zeros_like(sim.log.valid) | (np.arange(len(sim.log)) >= 150)[:, None]
+    log = monitoring.drop_samples(sim.log, np.zeros_like(sim.log.valid) | (np.arange(len(sim.log)) >= 150)[:, None]
                               & (np.arange(len(sim.log)) < 200)[:, None])
     tr = make_filter(sim.params, "ekf").run(log)
     low = tr.extras["low_confidence"].astype(bool)
@@ -140,7 +133,7 @@ def test_confidence_columns_flag_an_inconsistent_innovation_sequence():
     dof = np.full((T, 2), 3)
     d2 = np.full((T, 2), 3.0)
     d2[120:] = 30.0  # NIS ten times its expectation, accepted (gate off): model mismatch
-    cols = faults.confidence_columns(np.linspace(0, 20, T), d2, dof, np.ones((T, 2), bool), None)
+    cols = monitoring.confidence_columns(np.linspace(0, 20, T), d2, dof, np.ones((T, 2), bool), None)
     low = cols["low_confidence"].astype(bool)
     assert not low[:120].any() and low[130:].all()
 
@@ -227,7 +220,8 @@ def test_ekf_covariance_stays_symmetric_positive_definite_over_1e5_random_steps(
 def test_ukf_covariance_stays_symmetric_positive_definite_over_1e5_random_steps():
     w = sigma_weights(4)
     repairs, steps = _ukf_random_steps(8, 100_000, 4, 3, w.Wm, w.Wc, w.c)
-    assert steps == 100_000 and repairs >= 0
+    # no step needed the eigenvalue repair of sigma_points (a failure returns a negative code)
+    assert steps == 100_000 and repairs == 0
 
 
 # --- batch studies ------------------------------------------------------------------------

@@ -40,7 +40,7 @@ MAX_ENTRIES = 4  # 16 jobs: room for two kills even when jobs finish fast
 
 BENCH_SCRIPT = """
 import json, sys
-from needlenav.bench.planning.experiment import run_planning_bench
+from needlenav.bench.planning import run_planning_bench
 c = json.loads(sys.argv[1])
 run_planning_bench(c["out"], quick=True, backend=c["backend"], workers=c["workers"], methods=tuple(c["methods"]),
                    scene=c["scene"], query_list=tuple(c["queries"]), queries=len(c["queries"]),
@@ -176,7 +176,8 @@ def test_a_torn_last_log_line_loses_no_record_written_after_it(scene, reference,
     (out / "bench_config.json").write_text((reference / "bench_config.json").read_text())
     # two finished jobs, then a kill in the middle of writing the third
     (out / "jobs.jsonl").write_text(lines[0] + "\n" + lines[1] + "\n" + lines[2][: len(lines[2]) // 2])
-    from needlenav.bench.planning.experiment import read_log, run_planning_bench
+    from needlenav.bench.planning import run_planning_bench
+    from needlenav.bench.runlog import RunLog
 
     cfg = _bench_config(scene, out)
     run_planning_bench(out, quick=True, backend="serial", methods=METHODS, scene=cfg["scene"],
@@ -184,7 +185,7 @@ def test_a_torn_last_log_line_loses_no_record_written_after_it(scene, reference,
     text = (out / "jobs.jsonl").read_text()
     records = [json.loads(line) for line in text.splitlines() if line.strip()]  # every line whole
     assert len({r["key"] for r in records}) == len(lines) == len(records)
-    assert len(read_log(out / "jobs.jsonl")) == len(lines)
+    assert len(RunLog(out / "jobs.jsonl").read()) == len(lines)
     assert results_without_timing(out / "results.csv") == results_without_timing(reference / "results.csv")
 
 
@@ -251,12 +252,12 @@ class DyingPlanner:
 
 @pytest.fixture
 def dying(monkeypatch, scene):
-    from needlenav.planning import problem as base
+    from needlenav.planning import registry
     from needlenav.planning.problem import NeedleSpec
     from needlenav.scene.entry import entry_points
     from needlenav.scene.loading import load_scene
 
-    monkeypatch.setitem(base.PLANNER_TABLE, "dying", (__name__, "DyingPlanner"))
+    monkeypatch.setitem(registry.PLANNER_TABLE, "dying", (__name__, "DyingPlanner", None))
     sc = load_scene(obstacles=scene["obstacles"], brain=scene["brain"])
     eps = entry_points(sc, np.array([0.0, 0.0, 27.0]), 8.0, 6, NeedleSpec().radius_mm, rng=0)
     victim = 3

@@ -32,14 +32,12 @@ def test_spbn_direction_jacobian_matches_finite_differences(delta):
 
 
 def test_spbn_direction_is_the_tip_frame_x_axis():
-    rng = np.random.default_rng(4)
     eps = sm.epsilon(1.25)
     x = np.zeros(sm.N_STATES)
     x[:5] = [3.0, 1.0, 0.3, 5.0, 4e-4]
     x[sm.IPHI_A], x[sm.IPHI_B] = 0.4, -0.2
     _, rot = sm.tip_poses(x, eps)
     np.testing.assert_allclose(fd.spbn_directions(x, eps).reshape(2, 3), rot[:, :, 0], atol=1e-12)
-    assert rng is not None
 
 
 def test_pbn4_direction_is_the_tip_x_axis_and_its_jacobian_is_consistent():
@@ -80,7 +78,7 @@ def _roll_stats(sim, track):
     return float(np.percentile(roll[late], 95))
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+@pytest.mark.parametrize("kind", ["ekf-gated", "ukf"])
 def test_directions_improve_the_roll_of_a_steering_insertion(kind):
     from needlenav.estimation.needles.spbn.simulate import simulate_spbn
     from needlenav.estimation.registry import make_filter
@@ -114,3 +112,36 @@ def test_directions_survive_the_log_file_and_a_rotated_tracker_frame(tmp_path):
     ta = make_filter(a.params, "ukf").run(la)
     tb = make_filter(b.params, "ukf").run(lb2)
     np.testing.assert_allclose(_roll_stats(a, ta), _roll_stats(b, tb), rtol=1e-5)
+
+
+@pytest.mark.parametrize("model", ["spbn", "pbn4"])
+def test_ekf_gated_is_the_sequential_gated_ekf_and_ekf_leaves_the_axes_alone(model):
+    """``ekf-gated`` on a 5-DoF log is the gated sequential EKF on the model's adapter (what
+    ``ekf`` silently became on such logs before it had a name of its own); ``ekf`` is the
+    model's own EKF on the positions, the same with or without the axes."""
+    from needlenav.estimation.filters.sequential import GatedEKF
+    from needlenav.estimation.needles.pbn4.adapter import Pbn4Adapter
+    from needlenav.estimation.needles.pbn4.simulate import simulate
+    from needlenav.estimation.needles.spbn.adapter import SpbnAdapter
+    from needlenav.estimation.needles.spbn.simulate import simulate_spbn
+    from needlenav.estimation.registry import make_filter
+
+    if model == "spbn":
+        sim, adapter = simulate_spbn("p3", 0.28, 46, length_mm=30.0), SpbnAdapter
+    else:
+        sim, adapter = simulate("helix", 0.14, 47, length_mm=20.0), Pbn4Adapter
+    log5 = fd.add_directions(sim.log, sim.truth, 0.5, 48)
+    got = make_filter(sim.params, "ekf-gated", 3).run(log5)
+    want = GatedEKF(adapter(sim.params), 3).run(log5)
+    np.testing.assert_array_equal(got.position, want.position)
+    np.testing.assert_array_equal(got.quaternion, want.quaternion)
+    np.testing.assert_array_equal(got.pos_std_mm, want.pos_std_mm)
+    assert got.extras.keys() == want.extras.keys()
+    for k in got.extras:
+        np.testing.assert_array_equal(got.extras[k], want.extras[k])
+    # the gated EKF does use the axes
+    assert not np.array_equal(make_filter(sim.params, "ekf-gated", 3).run(sim.log).position, got.position)
+    plain, five = (make_filter(sim.params, "ekf").run(lg) for lg in (sim.log, log5))
+    np.testing.assert_array_equal(five.position, plain.position)
+    np.testing.assert_array_equal(five.roll_deg, plain.roll_deg)
+    assert "low_confidence" in five.extras

@@ -298,14 +298,17 @@ def mutated_plans(draw):
 
 @settings(FUZZ, max_examples=300)
 @given(plan=mutated_plans())
-@example(plan={**_good_plan(), "failures": 5})  # found by this test: TypeError in the report's reader
-def test_plan_json_readers_return_a_plan_or_a_clean_error(folder, plan):
-    from needlenav.io.plan_json import read_plan_json
-    from needlenav.report.planning_report import read_plan_view
+@example(plan={**_good_plan(), "failures": 5})  # found by this test: TypeError in the report's old reader
+@example(plan=_good_plan())
+def test_plan_json_reader_returns_a_plan_or_a_clean_error(folder, plan):
+    from needlenav.io.plan_json import plan_to_dict, read_plan_json, write_plan_json
 
     path = _file(folder, "plan.json", json.dumps(plan))
-    _clean(read_plan_json, path)
-    _clean(read_plan_view, path)
+    read = _clean(read_plan_json, path)
+    if read is not None:  # what it accepted, written back, reads back the same
+        again = path.parent / "again.json"
+        write_plan_json(again, read)
+        assert plan_to_dict(read_plan_json(again)) == plan_to_dict(read)
 
 
 # ---------------------------------------------------------------- EST.csv (report input)

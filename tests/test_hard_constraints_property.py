@@ -33,7 +33,8 @@ import pytest
 from scipy import ndimage
 
 from needlenav.errors import NoFeasiblePathError
-from needlenav.planning.problem import NeedleSpec, PlanningProblem, get_planner
+from needlenav.planning.problem import NeedleSpec, PlanningProblem
+from needlenav.planning.registry import get_planner
 from needlenav.scene import Scene, Volume
 
 N_SCENES = 40

@@ -7,39 +7,52 @@ import pytest
 from test_baselines import box_scene, problem
 
 from needlenav.errors import BadInputError
-from needlenav.planning.problem import get_planner
+from needlenav.geometry.frames import chord_transform
+from needlenav.planning.registry import get_planner
+from needlenav.planning.validity import FieldLookup, FreeSpace
 from needlenav.planning.verify import verify_path
 
 ompl = pytest.importorskip("ompl")
 
-from needlenav.planning.planners.ompl_peers import PointTest, axis_frame  # noqa: E402
 
-
-def test_point_test_agrees_with_the_vectorised_clearance_and_workspace():
+def test_scalar_validity_test_agrees_with_the_scene():
     scene = box_scene(n=32, obstacle=lambda w: np.linalg.norm(w - [2, 1, 0], axis=1) < 5)
-    test = PointTest(scene, 1.25)
+    test = FieldLookup(scene, 1.25)
     rng = np.random.default_rng(0)
     pts = rng.uniform(-17, 17, size=(400, 3))  # some outside the 32 mm grid
-    expected = scene.inside_workspace(pts) & (scene.surface_clearance(pts, 1.25) >= 0)
-    got = np.array([test(*p) for p in pts])
+    expected = scene.is_free(pts, 1.25)
+    got = np.array([test.point_free(*p) for p in pts])
     assert expected.any() and (~expected).any()
     assert np.array_equal(got, expected)
+    assert all(type(test.point_free(*p)) is bool for p in pts[:3])  # a numpy bool makes OMPL's binding raise
 
 
-def test_point_test_margin_ramps_from_entry_and_target():
+def test_scalar_validity_test_in_a_local_frame():
+    scene = box_scene(n=32, obstacle=lambda w: np.linalg.norm(w - [2, 1, 0], axis=1) < 5)
+    T = chord_transform(np.array([-10.0, 3.0, 1.0]), np.array([12.0, -4.0, 2.0]))
+    local = np.random.default_rng(1).uniform(-10, 25, size=(400, 3))
+    world = local @ T[:3, :3].T + T[:3, 3]
+    test = FieldLookup(scene, 1.25, transform=T)
+    expected = scene.is_free(world, 1.25)
+    assert expected.any() and (~expected).any()
+    assert np.array_equal([test.point_free(*p) for p in local], expected)
+
+
+def test_scalar_validity_margin_ramps_from_entry_and_target():
     scene = box_scene(n=32)
     far = np.array([0.0, 0.0, 0.0])
     entry, target = np.array([-15.0, 0, 0]), np.array([15.0, 0, 0])
     sc = float(scene.surface_clearance(far[None], 1.25)[0])
-    plain = PointTest(scene, 1.25)
-    strict = PointTest(scene, 1.25, margin_mm=sc + 1.0, slope=10.0, entry=entry, target=target)
-    assert plain(*far) and not strict(*far)
-    assert strict(*entry)  # depth 0: no margin at the entry
+    pb = problem(scene, entry=entry, target=target)
+    plain = FreeSpace(pb)
+    strict = FreeSpace(pb, margin_mm=sc + 1.0, slope=10.0)
+    assert plain.point_free(*far) and not strict.point_free(*far)
+    assert strict.point_free(*entry)  # depth 0: no margin at the entry
 
 
-def test_axis_frame_is_orthonormal_and_maps_x_to_entry_target():
+def test_chord_transform_is_orthonormal_and_maps_x_to_entry_target():
     ep, tp = np.array([3.0, -2.0, 5.0]), np.array([-20.0, 14.0, -1.0])
-    T = axis_frame(ep, tp)
+    T = chord_transform(ep, tp)
     R = T[:3, :3]
     assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
     D = np.linalg.norm(tp - ep)
@@ -70,8 +83,9 @@ def test_r3_rrtstar_then_eop_gives_a_verified_curve_with_first_solution_time():
 def test_ompl_planners_say_the_extra_is_missing(monkeypatch):
     monkeypatch.setitem(sys.modules, "ompl", None)  # import ompl -> ImportError
     for name in ("ompl-rrtstar", "ompl-bitstar", "ompl-informed-rrtstar", "ompl-vana"):
-        with pytest.raises(BadInputError, match="optional dependency ompl"):
+        with pytest.raises(BadInputError, match=r'optional dependency ompl: pip install "needlenav\[ompl\]" '
+                                                r'\(or pip install ompl\)'):
             get_planner(name)
-    from needlenav.bench.planning.experiment import METHODS, available_methods
+    from needlenav.bench.planning.jobs import METHODS, available_methods
 
     assert available_methods(METHODS) == ["ksv", "ellipsoidal", "rg-rrt", "astar"]

@@ -153,7 +153,7 @@ def test_geometric_orientation_is_right_on_clean_paired_data():
 # ---------------------------------------------------------------------- observability
 
 def test_roll_information_comes_from_the_distance_to_the_insertion_axis():
-    from needlenav.estimation.needles.pbn4 import observability as po
+    from needlenav.bench.estimation import observability as po
 
     needle = pm.Pbn4Needle()
     straight = pm.state_from_pose(np.zeros(5), np.zeros(4), np.zeros(4), needle.eps)

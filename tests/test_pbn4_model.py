@@ -9,6 +9,7 @@ from needlenav.errors import BadInputError
 from needlenav.estimation.needles.pbn4 import model as pm
 from needlenav.estimation.needles.pbn4 import simulate as ps
 from needlenav.estimation.needles.torsion import TorsionParams
+from needlenav.geometry.rotations import rot_x, rot_y, rot_z
 
 NO_TORSION = TorsionParams(a_deg=0.0)
 
@@ -98,11 +99,11 @@ def test_arc_reduces_to_the_planar_transforms_of_4_23():
     p, R = pm.arc_pose(s, 0.0, kh)
     xi, RH = kh * s, 1.0 / kh
     np.testing.assert_allclose(p, [RH * math.sin(xi), RH * (1 - math.cos(xi)), 0.0], atol=1e-12)
-    np.testing.assert_allclose(R, pm.rot_z(xi), atol=1e-12)
+    np.testing.assert_allclose(R, rot_z(xi), atol=1e-12)
     p, R = pm.arc_pose(s, kv, 0.0)
     xi, RV = kv * s, 1.0 / kv
     np.testing.assert_allclose(p, [RV * math.sin(xi), 0.0, -RV * (1 - math.cos(xi))], atol=1e-12)
-    np.testing.assert_allclose(R, pm.rot_y(xi), atol=1e-12)
+    np.testing.assert_allclose(R, rot_y(xi), atol=1e-12)
 
 
 def test_arc_series_is_continuous_at_its_switch():
@@ -119,7 +120,7 @@ def test_torsion_rotates_points_about_the_insertion_axis():
     x[pm.IPHI + 1] = 0.4
     q1 = pm.measurement(x, 2e-3, pm.epsilon_pbn4(1.25), offs).reshape(4, 3)
     np.testing.assert_allclose(q1[[0, 2, 3]], q0[[0, 2, 3]])
-    np.testing.assert_allclose(q1[1], pm.rot_x(0.4) @ q0[1], atol=1e-12)
+    np.testing.assert_allclose(q1[1], rot_x(0.4) @ q0[1], atol=1e-12)
 
 
 def _random_state(rng, big):

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from needlenav.cli import main
+from needlenav.errors import BadInputError
 from needlenav.io.markups import read_markup_points
 from needlenav.io.plan_json import read_plan_json
+from needlenav.planning.problem import NeedleSpec
 
 ENTRY, TARGET = "0,20,13", "36,21,15"
 
@@ -102,6 +104,19 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(files, tmp_path, cap
     assert err.count("\n") == 1 and message in err
     assert not out.exists()
     assert not any(p.name.startswith(".bad") for p in tmp_path.iterdir())
+
+
+def test_needle_errors_name_the_parameter_in_python_and_the_flag_on_the_command_line(files, tmp_path, capsys):
+    with pytest.raises(BadInputError, match=r"^kmax_per_mm must lie in \(0, 1\] mm\^-1, got 1.5$"):
+        NeedleSpec(kmax_per_mm=1.5)
+    with pytest.raises(BadInputError, match=r"^diameter_mm must lie in \(0, 20\] mm, got 0$"):
+        NeedleSpec(diameter_mm=0)
+    assert run(files, tmp_path / "a", "--entry", ENTRY, "--target", TARGET, "--kmax", "1.5") == 2
+    err = capsys.readouterr().err
+    assert "--kmax must lie in (0, 1] mm^-1, got 1.5" in err and "kmax_per_mm" not in err
+    assert run(files, tmp_path / "b", "--entry", ENTRY, "--target", TARGET, "--diameter", "25") == 2
+    err = capsys.readouterr().err
+    assert "--diameter must lie in (0, 20] mm, got 25.0" in err and "diameter_mm" not in err
 
 
 def test_help_shows_an_example(capsys):

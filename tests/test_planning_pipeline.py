@@ -8,10 +8,11 @@ from _planning_scenes import ball_scene, problem
 
 from needlenav.errors import BadInputError
 from needlenav.geometry.nurbs import NurbsCurve
+from needlenav.geometry.polyline import densify, menger_curvature
 from needlenav.io.plan_json import plan_to_dict, strip_timing
 from needlenav.planning.metrics import path_metrics
 from needlenav.planning.pipeline import plan_entry_area
-from needlenav.planning.verify import densify, menger_curvature, verify_path
+from needlenav.planning.verify import verify_path
 
 SCENE = ball_scene(40, balls=((20, 20, 20, 4),))
 ENTRY, TARGET = (0.0, 20.0, 13.0), (36.0, 21.0, 15.0)
@@ -123,8 +124,8 @@ def test_unreachable_target_gives_failures_with_reasons():
     ({"target": (20.0, 20, 20)}, "surface clearance"),
     ({"target": (20.0, 20, 25.0)}, "surface clearance"),
     ({"entry": (36.0, 21.0, 15.0)}, "same point"),
-    ({"entry_radius_mm": -1.0}, "entry-radius"),
-    ({"max_entries": 0}, "max-entries"),
+    ({"entry_radius_mm": -1.0}, "entry_radius_mm"),
+    ({"max_entries": 0}, "max_entries"),
     ({"target": (np.nan, 0, 0)}, "finite"),
     ({"target": (1.0, 2.0)}, "three coordinates"),
     ({"planner": "nope"}, "unknown planner"),
@@ -137,7 +138,7 @@ def test_bad_queries_are_refused(kwargs, message):
 
 def test_free_arcs_go_round_an_obstacle_on_the_chord():
     from needlenav.planning.planners.ksv import arc_raw_paths
-    from needlenav.planning.rrt_star import FreeSpace
+    from needlenav.planning.validity import FreeSpace
 
     pb = problem(SCENE, (0, 20, 20), (39, 20, 20), kmax=0.08)  # the ball sits on the chord
     arcs = arc_raw_paths(pb, FreeSpace(pb, margin_mm=0.5))
@@ -153,18 +154,19 @@ def test_free_arcs_go_round_an_obstacle_on_the_chord():
 
 
 def test_after_the_ksv_the_planner_tries_free_arcs_then_the_ellipsoid():
-    from needlenav.planning.planners.ksv import ARCS, BEZIERS, KSVPlanner
+    from needlenav.planning.planners.ksv import KSVPlanner, RawPathFamily
     from needlenav.planning.search_volume import EllipsoidRegion, KinematicSearchVolume
 
     steps = KSVPlanner().attempts(problem(SCENE, ENTRY, TARGET))
-    kinds = [a.region if isinstance(a.region, str) else type(a.region) for a in steps]
-    assert kinds == [KinematicSearchVolume] * 2 + [ARCS] * 2 + [BEZIERS] * 2 + [EllipsoidRegion] * 2
+    kinds = [a.region if isinstance(a.region, RawPathFamily) else type(a.region) for a in steps]
+    assert kinds == ([KinematicSearchVolume] * 2 + [RawPathFamily.ARCS] * 2 + [RawPathFamily.BEZIERS] * 2
+                     + [EllipsoidRegion] * 2)
     assert [a.search_margin for a in steps][:2] == [1.0, 0.05]
 
 
 def test_cubic_curve_family_is_free_and_curvature_bounded():
     from needlenav.planning.planners.ksv import bezier_raw_paths
-    from needlenav.planning.rrt_star import FreeSpace
+    from needlenav.planning.validity import FreeSpace
 
     pb = problem(SCENE, (0, 20, 20), (39, 20, 20), kmax=0.08)  # the ball sits on the chord
     curves = bezier_raw_paths(pb, FreeSpace(pb))

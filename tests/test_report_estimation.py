@@ -11,15 +11,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from needlenav.cli import main
+from needlenav.geometry.rotations import orientation_error_deg, quaternion_to_matrix, wrap_deg
 from needlenav.report.estimation_report import (
     estimation_report_html,
     heading_deg,
     load_estimation,
-    orientation_error_deg,
     position_figure,
-    rotation_matrices,
     summary_rows,
-    wrap_deg,
 )
 
 
@@ -99,7 +97,7 @@ def test_rotation_matrices_match_scipy():
     q = rng.normal(size=(20, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     expected = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
-    np.testing.assert_allclose(rotation_matrices(q), expected, atol=1e-12)
+    np.testing.assert_allclose(quaternion_to_matrix(q), expected, atol=1e-12)
 
 
 def test_orientation_error_is_the_rotation_angle_and_sign_blind():

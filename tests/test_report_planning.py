@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from needlenav.cli import main
+from needlenav.geometry import polyline
+from needlenav.io.plan_json import read_plan_json
 from needlenav.report import figures as F
 from needlenav.report.planning_report import (
     best_path_profiles,
     load_plan_scene,
     planning_report_html,
-    read_plan_view,
     view3d_figure,
 )
 from needlenav.scene.loading import load_scene
@@ -80,8 +81,8 @@ def test_report_is_self_contained_no_external_resources(plan_dir):
 
 
 def test_obstacle_meshes_are_in_world_ras_and_in_class_colours(plan_dir):
-    plan = read_plan_view(plan_dir / "plan.json")
-    scene, _ = load_plan_scene(plan)  # names from plan.json's scene.labels
+    plan = read_plan_json(plan_dir / "plan.json")
+    scene, _ = load_plan_scene(plan, plan_dir / "plan.json")  # names from plan.json's scene.labels
     fig, colours = view3d_figure(plan, scene)
     meshes = {t.name: t for t in fig.data if t.type == "mesh3d"}
     vent = meshes["lateral ventricles (label 1)"]
@@ -97,19 +98,19 @@ def test_obstacle_meshes_are_in_world_ras_and_in_class_colours(plan_dir):
     assert np.all(np.abs(rb - D.BRAIN_RADIUS_MM) < 2.0)
     assert "entry area (r = 10 mm)" in meshes
     area = meshes["entry area (r = 10 mm)"]
-    d = np.linalg.norm(np.stack([area.x, area.y, area.z], axis=1) - plan.entry, axis=1)
+    d = np.linalg.norm(np.stack([area.x, area.y, area.z], axis=1) - plan.query["entry"], axis=1)
     assert d.max() <= 10.0 + 0.5
 
 
 def test_candidates_coloured_by_cost_best_highlighted_hover_has_metrics(plan_dir, scene):
-    plan = read_plan_view(plan_dir / "plan.json")
+    plan = read_plan_json(plan_dir / "plan.json")
     fig, _ = view3d_figure(plan, scene)
     paths = [t for t in fig.data if t.type == "scatter3d" and t.mode == "lines"]
     assert len(paths) == len(plan.candidates)
     best = [t for t in paths if t.line.color == F.BEST_COLOUR]
     assert len(best) == 1 and best[0].line.width > max(t.line.width for t in paths if t is not best[0])
     np.testing.assert_allclose(np.stack([best[0].x, best[0].y, best[0].z], axis=1),
-                               plan.candidates[plan.best].points)
+                               plan.best.points)
     for rank, c in enumerate(plan.candidates, start=1):
         trace = next(t for t in paths if f"#{rank}</b>" in t.hovertemplate)
         assert f"{c.metrics['cost']:.4g}" in trace.hovertemplate
@@ -123,11 +124,11 @@ def test_candidates_coloured_by_cost_best_highlighted_hover_has_metrics(plan_dir
 
 
 def test_clearance_profile_matches_the_scene_and_its_minimum_is_d_min(plan_dir, scene):
-    plan = read_plan_view(plan_dir / "plan.json")
+    plan = read_plan_json(plan_dir / "plan.json")
     prof = best_path_profiles(plan, scene)
-    best = plan.candidates[plan.best]
+    best = plan.best
     s = prof["s_clear"]
-    assert np.all(np.diff(s) <= 0.1 + 1e-9) and abs(s[-1] - F.arc_length(best.points)[-1]) < 1e-9
+    assert np.all(np.diff(s) <= 0.1 + 1e-9) and abs(s[-1] - polyline.cumulative_length(best.points)[-1]) < 1e-9
     expected = scene.clearance.clearance(best.points) - D.DIAMETER / 2
     assert abs(float(np.min(prof["surface_clearance"])) - expected.min()) < 0.05
     assert abs(float(np.min(prof["surface_clearance"])) - best.metrics["d_min_mm"]) < 0.05
@@ -135,13 +136,11 @@ def test_clearance_profile_matches_the_scene_and_its_minimum_is_d_min(plan_dir, 
 
 def test_curvature_profile_uses_the_nurbs_when_the_plan_has_one(tmp_path, scene_paths):
     D.make_plan(tmp_path / "p", scene_paths, n_candidates=1, failures=0)  # the only candidate has a curve
-    plan = read_plan_view(tmp_path / "p" / "plan.json")
-    scene, _ = load_plan_scene(plan)
+    plan = read_plan_json(tmp_path / "p" / "plan.json")
+    scene, _ = load_plan_scene(plan, tmp_path / "p" / "plan.json")
     prof = best_path_profiles(plan, scene)
     assert "NURBS" in prof["curvature_source"]
-    from needlenav.geometry.nurbs import NurbsCurve
-
-    curve = NurbsCurve.from_dict(plan.candidates[0].curve)
+    curve = plan.candidates[0].curve  # plan.json's curve object, read as a NurbsCurve
     assert abs(prof["curvature"].max() - curve.curvature(np.linspace(0, 1, 2001)).max()) < 1e-4
     assert abs(prof["s_curv"][-1] - curve.length()) < 0.05
 
@@ -150,8 +149,8 @@ def test_curvature_profile_uses_the_nurbs_when_the_plan_has_one(tmp_path, scene_
 def test_discrete_curvature_of_a_circular_arc(kappa):
     pts = D.arc_points(np.array([0.0, 0.0, 30.0]), np.array([0.0, 0.0, -30.0]), kappa, np.array([1.0, 0, 0]))
     pts = np.round(pts, 4)  # as stored with 4 decimals
-    s, k = F.discrete_curvature(pts)
-    assert abs(s[-1] - F.arc_length(pts)[-1]) < 1e-9
+    s, k = polyline.windowed_curvature(pts)
+    assert abs(s[-1] - polyline.cumulative_length(pts)[-1]) < 1e-9
     np.testing.assert_allclose(k, kappa, atol=0.0006)
 
 
@@ -193,6 +192,16 @@ def test_relative_scene_paths_are_found_beside_the_plan(tmp_path, scene_paths, m
                                          "brain": Path("../scene/brain_mask.nii.gz")})
     monkeypatch.chdir(tmp_path)  # not the plan's folder: found relative to the plan
     assert main(["report", str(plan.parent)]) == 0
+
+
+def test_plan_json_reads_back_everything_the_writer_writes(plan_dir):
+    from needlenav.io.plan_json import plan_to_dict
+
+    written = json.loads((plan_dir / "plan.json").read_text())
+    plan = read_plan_json(plan_dir / "plan.json")
+    assert plan.best is plan.candidates[0]
+    assert [type(c.curve).__name__ for c in plan.candidates].count("NurbsCurve") == 1
+    assert json.loads(json.dumps(plan_to_dict(plan))) == {**written, "notes": []}
 
 
 # ------------------------------------------------------------------------ bad input
@@ -241,6 +250,13 @@ def test_binary_plan_json_is_bad_input(plan_dir, capsys):
     (lambda p: p.update(best=17), "'best' must index candidates"),
     (lambda p: p["scene"].update(source="/no/such/labels.nii.gz"), "does not exist"),
     (lambda p: p.update(candidates="none"), "'candidates' must be a list"),
+    (lambda p: p.pop("version"), "missing key 'version'"),
+    (lambda p: p["needle"].update(kmax_per_mm=0), "needle.kmax_per_mm must be a finite number > 0"),
+    (lambda p: p.update(best=1), "'best' must index candidates"),
+    (lambda p: p["candidates"][2]["entry"].__setitem__(0, "1"), "candidates[2].entry"),
+    (lambda p: next(c for c in p["candidates"] if "curve" in c)["curve"].update(knots=[0, 1]), ".curve.knots"),
+    (lambda p: p["failures"][0].pop("reason"), "failures[0]: missing key 'reason'"),
+    (lambda p: p["scene"].update(labels=["ventricles"]), "scene.labels"),
 ])
 def test_plan_json_with_a_wrong_field_is_bad_input(plan_dir, capsys, edit, needle):
     plan = json.loads((plan_dir / "plan.json").read_text())

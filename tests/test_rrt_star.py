@@ -3,8 +3,10 @@
 import numpy as np
 from _planning_scenes import ball_scene, problem
 
-from needlenav.planning.rrt_star import FreeSpace, GridSampler, RRTStarParams, grow_raw_paths
+from needlenav.planning.rrt_star import GridSampler, RRTStarParams, grow_raw_paths
 from needlenav.planning.search_volume import EllipsoidRegion, KinematicSearchVolume
+from needlenav.planning.validity import FreeSpace
+from needlenav.scene import Scene, Volume
 
 SCENE = ball_scene(40, balls=((20, 20, 20, 5),))
 
@@ -91,8 +93,6 @@ def test_empty_stream_and_unreachable_target_give_no_path():
     n = 30
     ijk = np.indices((n, n, n)).transpose(1, 2, 3, 0)
     d = np.linalg.norm(ijk - 15, axis=-1)
-    from needlenav.scene import Scene, Volume
-
     shell = Scene.from_volumes(Volume(((d >= 5) & (d <= 8)).astype(np.int16), np.eye(4)))
     pb = problem(shell, (0, 15, 15), (15, 15, 15))
     free = FreeSpace(pb)
@@ -141,7 +141,10 @@ def test_compiled_and_numpy_free_space_tests_agree():
     pb = blocked_problem()
     f = FreeSpace(pb, margin_mm=1.0, slope=0.2)
     pts = np.random.default_rng(0).uniform(-2, 42, (3000, 3))
-    sc, inside = f.surface_clearance_inside(pts)
-    reference = (sc >= f.required(pts)) & inside
+    reference = f.points_free_reference(pts)
+    sc = SCENE.surface_clearance(pts, pb.needle.radius_mm)
+    assert np.array_equal(reference, SCENE.inside_workspace(pts) & (sc >= f.required(pts)))
+    assert reference.any() and (~reference).any()
     assert np.array_equal(f.points_free(pts), reference)
     assert np.array_equal(f.points_free(pts, f.required(pts)), reference)
+    assert np.array_equal([f.point_free(*p) for p in pts], reference)

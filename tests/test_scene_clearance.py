@@ -115,3 +115,35 @@ def test_surface_clearance_subtracts_the_needle_radius():
 def test_empty_obstacle_volume_is_refused():
     with pytest.raises(BadInputError, match="obstacle set is empty"):
         ClearanceField.from_obstacles(Volume(np.zeros((4, 4, 4), np.uint8), np.eye(4)))
+
+
+def _masked_scene():
+    from needlenav.scene import Scene
+
+    shape, affine = _lps_anisotropic_grid()
+    obstacles = Volume(_rasterise(shape, affine), affine)
+    grid = Volume(np.zeros(shape, np.uint8), affine)
+    centres = grid.world_coordinates().reshape(*shape, 3)
+    brain = Volume((np.linalg.norm(centres - [1.0, 0.0, 0.0], axis=-1) <= 14.0).astype(np.uint8), affine)
+    return Scene.from_volumes(obstacles, brain)
+
+
+def test_is_free_is_inside_the_workspace_with_enough_surface_clearance():
+    scene = _masked_scene()
+    pts = np.random.default_rng(3).uniform(-25, 25, (2000, 3))
+    sc = scene.surface_clearance(pts, 1.25)
+    inside = scene.inside_workspace(pts)
+    assert np.array_equal(scene.is_free(pts, 1.25), inside & (sc >= 0))
+    need = np.linspace(0.0, 2.0, len(pts))
+    assert np.array_equal(scene.is_free(pts, 1.25, need), inside & (sc >= need))
+    assert scene.is_free(pts, 1.25).any() and not scene.is_free(pts, 1.25).all()
+
+
+def test_workspace_box_holds_exactly_the_mask_voxel_centres():
+    scene = _masked_scene()
+    lo, hi = scene.workspace_box
+    centres = scene.obstacles.world_coordinates(scene.workspace_mask)
+    assert np.allclose(lo, centres.min(axis=0)) and np.allclose(hi, centres.max(axis=0))
+    assert scene.workspace_box is scene.workspace_box  # computed once
+    with pytest.raises(ValueError):
+        lo[0] = 0.0  # read-only

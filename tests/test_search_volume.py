@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from needlenav.geometry.frames import CHORD_HELPERS, chord_axis, chord_frame, chord_transform
 from needlenav.planning.search_volume import EllipsoidRegion, KinematicSearchVolume, b_centre
 
 K = 0.014
@@ -124,3 +125,36 @@ def test_a_k_max_arc_leaves_the_ksv_but_lies_in_the_arc_lens():
     assert not v.contains(arc).all()  # the KSV (heading along the axis) excludes it
     assert lens.max_radial_mm == pytest.approx(R - np.sqrt(R**2 - D**2 / 4))
     assert v.max_radial_mm < lens.max_radial_mm
+
+
+# ---------------------------------------------------------------- the chord frame (geometry.frames)
+
+
+@pytest.mark.parametrize("helper", CHORD_HELPERS)
+@pytest.mark.parametrize("direction", [(1, 2, -0.5), (0, 0, 1), (0.05, 0, -1), (1, 0, 0), (0, 1, 1e-9)])
+def test_chord_frame_is_right_handed_and_orthonormal(helper, direction):
+    entry = np.array([3.0, -2.0, 5.0])
+    target = entry + 40.0 * np.asarray(direction, float)
+    u, a, b, D = chord_frame(entry, target, helper)
+    R = np.column_stack([u, a, b])
+    assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+    assert np.allclose(entry + D * u, target)
+    T = chord_transform(entry, target, helper)
+    assert np.array_equal(T[:3, :3], R) and np.array_equal(T[:3, 3], entry)
+
+
+def test_chord_frame_helper_rules():
+    o = np.zeros(3)
+    # "z": world z unless the chord is within ~25 degrees of it, then world x
+    assert np.allclose(chord_frame(o, [1.0, 0, 0], "z")[1], [0, -1, 0])
+    assert np.allclose(chord_frame(o, [0.1, 0, 1.0], "z")[1], [0, 1, 0])  # u x x
+    # "least": the world axis of the chord's smallest component
+    assert np.allclose(chord_frame(o, [1.0, 0.2, 0.5], "least")[1], np.cross([1, 0.2, 0.5], [0, 1, 0])
+                       / np.linalg.norm(np.cross([1, 0.2, 0.5], [0, 1, 0])))
+    # "z-or-x": world z unless the chord is (nearly) along it
+    assert np.allclose(chord_frame(o, [0.1, 0, 1.0], "z-or-x")[1], [0, -1, 0])  # u x z
+    assert np.allclose(chord_frame(o, [0, 0, 1.0], "z-or-x")[1], [0, 1, 0])  # u x x
+    with pytest.raises(ValueError, match="coincide"):
+        chord_axis(o, o)
+    with pytest.raises(ValueError, match="helper"):
+        chord_frame(o, [1.0, 0, 0], "y")

@@ -63,7 +63,6 @@ def test_update_with_linear_h_equals_the_kalman_update_on_present_rows():
 
 
 def test_no_present_row_leaves_the_state_alone_and_gating_rejects_an_outlier():
-    rng = np.random.default_rng(3)
     n, m = 3, 3
     w = sigma_weights(n)
     x, P = np.zeros(n), np.eye(n) * 0.01
@@ -78,7 +77,6 @@ def test_no_present_row_leaves_the_state_alone_and_gating_rejects_an_outlier():
     assert d2 > 16.0
     np.testing.assert_array_equal(x1, x)
     np.testing.assert_array_equal(P1, P)
-    assert rng is not None
 
 
 def test_angle_states_average_across_the_wrap():

@@ -5,12 +5,14 @@
     needlenav bench estimation --out DIR [--quick]
 
 Both write DIR/results.csv, DIR/summary.json, DIR/report.md and figures; a run restarted on
-the same DIR resumes. The estimation bench lives in ``needlenav.bench.estimation.fig45``
-(``run_estimation_bench(out_dir, quick, progress)``) and is imported only when asked for.
+the same DIR resumes. The benchmarks live in ``needlenav.bench.planning``
+(``run_planning_bench``) and ``needlenav.bench.estimation`` (``run_estimation_bench``) and
+are imported only when asked for (CLI start-up).
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ..errors import BadInputError
@@ -24,12 +26,12 @@ def register(subparsers) -> None:
         epilog="examples:\n  needlenav bench planning --out bench_planning --quick\n"
                "  needlenav bench planning --out bench_planning --backend dask --scheduler tcp://10.0.0.5:8786\n"
                "  needlenav bench estimation --out bench_estimation --quick",
-        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="bench", metavar="BENCH", parser_class=type(p))
 
     pl = sub.add_parser("planning", help="Fig. 3.7, Tables 3.2 and 3.3 on the built-in brain",
                         epilog="example:\n  needlenav bench planning --out bench_planning --quick",
-                        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     pl.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun on it resumes)")
     pl.add_argument("--quick", action="store_true",
                     help="3 entry areas x 5 entry points, OMPL at 1 s; Tables 3.2/3.3 left to the full run")
@@ -47,7 +49,7 @@ def register(subparsers) -> None:
 
     es = sub.add_parser("estimation", help="the chapter-4 filter comparison",
                         epilog="example:\n  needlenav bench estimation --out bench_estimation --quick",
-                        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     es.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun on it resumes)")
     es.add_argument("--quick", action="store_true", help="a small, fast subset")
     es.set_defaults(func=_estimation)
@@ -74,7 +76,7 @@ def _planning(args) -> int:
         if not (args.ompl_budget > 0):
             raise BadInputError(f"--ompl-budget must be > 0 s, got {args.ompl_budget}")
         overrides["ompl_budget_s"] = args.ompl_budget
-    from ..bench.planning.experiment import run_planning_bench
+    from ..bench.planning import run_planning_bench
 
     summary = run_planning_bench(args.out, quick=args.quick, backend=args.backend, scheduler=args.scheduler,
                                  progress=progress, workers=args.workers, **overrides)
@@ -93,7 +95,7 @@ def _fmt(v) -> str:
 
 
 def _estimation(args) -> int:
-    from ..bench.estimation.fig45 import run_estimation_bench
+    from ..bench.estimation import run_estimation_bench
 
     run_estimation_bench(args.out, args.quick, progress)
     print(f"report: {args.out}/report.md")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from ._common import parse_integer
 
 
@@ -15,7 +17,10 @@ def register(subparsers) -> None:
                      "and filter settings of PARAMS.toml; writes EST.csv."))
     p.add_argument("--params", required=True, help="PARAMS.toml")
     p.add_argument("--log", required=True, help="LOG.csv")
-    p.add_argument("--filter", default="ekf", help=f"filter: {', '.join(FILTER_NAMES)} (default ekf)")
+    p.add_argument("--filter", default="ekf",
+                   help=(f"filter: {', '.join(FILTER_NAMES)} (default ekf). ekf uses the sensor "
+                         "positions only; ekf-gated (the EKF gated per sensor), ukf and pf also use "
+                         "the 5-DoF sensor axes (s<i>_ux..s<i>_uz) when the log has them"))
     p.add_argument("--seed", default="0", help="random seed for sampling filters (default 0)")
     p.add_argument("--out", required=True, help="output EST.csv")
     p.set_defaults(func=run)
@@ -32,6 +37,9 @@ def run(args) -> int:
     model = get_model(params.model)
     filt = make_filter(params, args.filter, seed)
     log = read_insertion_log(args.log, model.n_segments)
+    if args.filter == "ekf" and log.directions is not None:
+        print(f"needlenav estimate: {args.log}: the 5-DoF sensor axes are not used by --filter ekf "
+              "(--filter ekf-gated uses them)", file=sys.stderr)
     track = filt.run(log)
     write_track(args.out, track)
     return 0

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
 from ..errors import BadInputError
@@ -62,7 +61,8 @@ def run(args) -> int:
     from ..io.markups import write_best_path, write_candidates, write_entry_target
     from ..io.plan_json import write_plan_json
     from ..planning.pipeline import plan_entry_area
-    from ..planning.problem import NeedleSpec, get_planner
+    from ..planning.problem import NeedleSpec, check_needle_value
+    from ..planning.registry import get_planner
     from ..scene.loading import load_scene
 
     # every argument is checked before the (slow) scene and before any output
@@ -72,7 +72,9 @@ def run(args) -> int:
     if radius < 0:
         raise BadInputError(f"--entry-radius must be >= 0 mm, got {args.entry_radius}")
     max_entries = parse_integer(args.max_entries, "--max-entries", minimum=1)
-    needle = NeedleSpec(kmax_per_mm=parse_number(args.kmax, "--kmax"), diameter_mm=parse_number(args.diameter, "--diameter"))
+    kmax = check_needle_value("kmax_per_mm", parse_number(args.kmax, "--kmax"), name="--kmax")
+    diameter = check_needle_value("diameter_mm", parse_number(args.diameter, "--diameter"), name="--diameter")
+    needle = NeedleSpec(kmax_per_mm=kmax, diameter_mm=diameter)
     seed = parse_integer(args.seed, "--seed", minimum=0)
     workers = (os.cpu_count() or 1) if args.workers is None else parse_integer(args.workers, "--workers", minimum=1)
     get_planner(args.planner)
@@ -126,9 +128,3 @@ def format_table(plan) -> str:
         e = ",".join(f"{v:.1f}" for v in f.entry)
         lines.append(f"  no path from {e}: {f.reason}")
     return "\n".join(lines)
-
-
-def main(argv=None) -> int:  # pragma: no cover - convenience
-    from ..cli import main as cli_main
-
-    return cli_main(["plan", *(sys.argv[1:] if argv is None else argv)])

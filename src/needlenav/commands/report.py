@@ -50,7 +50,7 @@ def classify(target: str | Path) -> tuple[str, Path, Path]:
     if path.name == "plan.json":
         return "planning", path.parent, path.parent / REPORT_NAME
     if path.suffix.lower() == ".csv":
-        from ..report.estimation_report import looks_like_estimate
+        from ..io.estimate_csv import looks_like_estimate
 
         if looks_like_estimate(path):
             return "estimation", path, path.parent / REPORT_NAME

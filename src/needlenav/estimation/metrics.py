@@ -6,8 +6,10 @@
   with theta = 0; PBN: 4.26 and 4.32), i.e. scipy's intrinsic ``"XZY"`` sequence giving
   (roll phi, yaw psi, pitch theta). The thesis names the three angles but not the
   sequence; this one makes roll equal the torsion state exactly.
-* roll error — the torsion error ``wrap(phi_est - phi_true)`` in (-180, 180] deg.
-* orientation error — geodesic angle of ``R_true^T R_est`` (deg), sequence-free.
+* roll error — the torsion error ``wrap(phi_est - phi_true)`` in (-180, 180] deg
+  (:func:`needlenav.geometry.rotations.wrap_deg`).
+* orientation error — geodesic angle of ``R_true^T R_est`` (deg), sequence-free
+  (:func:`needlenav.geometry.rotations.orientation_error_deg`, imported here).
 * convergence length — the insertion depth (mm from the first row) after which the roll
   error stays within a tolerance (5 deg) to the end of the log; ``inf`` if the last sample
   is outside it.
@@ -18,13 +20,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..geometry.rotations import orientation_error_deg, wrap_deg
+
+__all__ = ["EULER_SEQ", "position_error", "euler_angles_deg", "angle_errors_deg", "orientation_error_deg",
+           "roll_error_deg", "convergence_length"]
+
 EULER_SEQ = "XZY"  # intrinsic: R = Rx(roll) Rz(yaw) Ry(pitch)
-
-
-def wrap_deg(a):
-    """Wrap degrees to (-180, 180]."""
-    w = (np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0
-    return np.where(w == -180.0, 180.0, w)
 
 
 def position_error(est_pos: np.ndarray, true_pos: np.ndarray) -> np.ndarray:
@@ -53,14 +54,6 @@ def angle_errors_deg(est_quat: np.ndarray, true_quat: np.ndarray) -> dict:
     return {"roll": d[..., 0], "yaw": d[..., 1], "pitch": d[..., 2]}
 
 
-def orientation_error_deg(est_quat: np.ndarray, true_quat: np.ndarray) -> np.ndarray:
-    """Geodesic angle (deg) between estimated and true orientations."""
-    e = np.asarray(est_quat, dtype=float)
-    t = np.asarray(true_quat, dtype=float)
-    dot = np.abs(np.sum(e * t, axis=-1) / (np.linalg.norm(e, axis=-1) * np.linalg.norm(t, axis=-1)))
-    return np.rad2deg(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
-
-
 def roll_error_deg(est_roll_deg, true_roll_deg) -> np.ndarray:
     """Torsion error wrap(est - true) in (-180, 180] deg."""
     return wrap_deg(np.asarray(est_roll_deg) - np.asarray(true_roll_deg))
@@ -80,12 +73,3 @@ def convergence_length(depth_mm: np.ndarray, err_deg: np.ndarray, tol_deg: float
     if last_bad == depth.shape[0] - 1:
         return float("inf")
     return float(depth[last_bad + 1] - depth[0])
-
-
-def quantiles(values: np.ndarray, qs=(50, 95)) -> list:
-    """Percentiles of the finite entries (NaN where there are none)."""
-    v = np.asarray(values, dtype=float).ravel()
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return [float("nan")] * len(qs)
-    return [float(x) for x in np.percentile(v, qs)]

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import BadInputError
+from .polyline import segment_lengths
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,11 +53,11 @@ class CardinalSpline:
         if not (0.0 <= tension < 1.0):
             raise BadInputError(f"cardinal-spline tension must lie in [0, 1), got {tension}")
         keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
+        keep[1:] = segment_lengths(pts) > 1e-9
         pts = pts[keep]
         if len(pts) < 2:
             raise BadInputError("a cardinal spline needs two distinct vertices")
-        chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        chords = segment_lengths(pts)
         t = np.concatenate([[0.0], np.cumsum(chords)])
         m = np.empty_like(pts)
         m[1:-1] = (pts[2:] - pts[:-2]) / (t[2:] - t[:-2])[:, None]
@@ -103,9 +104,3 @@ class CardinalSpline:
         last = kappa[-1][-1:] if kappa else np.zeros(1)
         kappa.append(last)
         return np.concatenate(points), np.concatenate(kappa)
-
-
-def smooth_with_cardinal_spline(vertices: np.ndarray, tension: float = 0.0,
-                                spacing_mm: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """Points ndarray(M,3) and curvature ndarray(M) of the cardinal spline through ``vertices``."""
-    return CardinalSpline.through(vertices, tension).evaluate(spacing_mm)

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .polyline import cumulative_length, length, segment_lengths
+
 
 def knot_vector(control_points: np.ndarray, degree: int) -> np.ndarray:
     """Clamped knot vector ndarray(n+p+2) for control points ndarray(n+1,3).
@@ -44,7 +46,7 @@ def knot_vector(control_points: np.ndarray, degree: int) -> np.ndarray:
     n_ctrl = len(pts)
     if n_ctrl < degree + 1:
         raise ValueError(f"a degree-{degree} NURBS needs at least {degree + 1} control points, got {n_ctrl}")
-    chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    chords = segment_lengths(pts)
     total = chords.sum()
     if total <= 0:
         ubar = np.linspace(0.0, 1.0, n_ctrl)
@@ -127,13 +129,6 @@ def curvature(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
     return np.where(speed > 1e-12, k, np.inf)
 
 
-def cumulative_length(points: np.ndarray) -> np.ndarray:
-    """ndarray(..., S): polyline length from the first point to each point (mm)."""
-    seg = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
-    zeros = np.zeros(seg.shape[:-1] + (1,))
-    return np.concatenate([zeros, np.cumsum(seg, axis=-1)], axis=-1)
-
-
 def trapezoid_length(speed: np.ndarray, u: np.ndarray) -> np.ndarray:
     """l = integral |C'(u)| du by the trapezoidal rule; ``speed`` ndarray(..., S)."""
     du = np.diff(u)
@@ -184,7 +179,7 @@ class NurbsCurve:
         of intervals is ceil(length / spacing), so no gap exceeds the spacing by more than
         the dense grid's chord error.
         """
-        rough = max(float(np.sum(np.linalg.norm(np.diff(self.control_points, axis=0), axis=1))), 1e-9)
+        rough = max(float(length(self.control_points)), 1e-9)
         dense_u = np.linspace(0.0, 1.0, max(64, int(np.ceil(rough / spacing_mm * oversample)) + 1))
         cum = cumulative_length(self.evaluate(dense_u))
         count = max(1, int(np.ceil(cum[-1] / spacing_mm)))

@@ -22,6 +22,7 @@ from ..estimation.data import PoseTrack
 from .atomic import write_text
 
 _POSE_FIELDS = ["x", "y", "z", "qw", "qx", "qy", "qz", "roll_deg"]
+REQUIRED_EST_COLUMNS = ("t", "1_x", "1_qw", "1_roll_deg", "1_pos_std_mm")
 
 
 def track_columns(n_segments: int, truth: bool = False) -> list[str]:
@@ -61,6 +62,18 @@ def format_track(track: PoseTrack, truth: bool = False) -> str:
 def write_track(path: str | os.PathLike, track: PoseTrack, truth: bool = False) -> None:
     """Write ``track`` as EST.csv (``truth=False``) or truth.csv (``truth=True``), atomically."""
     write_text(path, format_track(track, truth))
+
+
+def looks_like_estimate(path: str | os.PathLike) -> bool:
+    """True when the CSV's header has the estimate columns (:data:`REQUIRED_EST_COLUMNS`)."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = {h.strip() for h in next(csv.reader(fh), [])}
+    except UnicodeDecodeError:
+        raise BadInputError(f"{path}: not a text CSV file") from None
+    except OSError as exc:
+        raise BadInputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    return all(c in header for c in REQUIRED_EST_COLUMNS)
 
 
 def read_track(path: str | os.PathLike, truth: bool | None = None) -> PoseTrack:

@@ -13,7 +13,7 @@ Objective (thesis eq. of F_obj, after Jalel et al. 2015):
 
 - l: arc length, integral |C'(u)| du (trapezoidal rule on the samples);
 - P_o: samples "in an obstacle": surface clearance below the safety margin d_safe(q) of
-  :class:`~needlenav.planning.rrt_star.FreeSpace` (0 gives the contract test), or outside
+  :class:`~needlenav.planning.validity.FreeSpace` (0 gives the contract test), or outside
   the workspace;
 - P_c: samples whose *true* curvature |C'xC''|/|C'|^3 exceeds k_lim = curvature_margin
   * k_max (the thesis writes "second derivative"; that is not curvature);
@@ -71,9 +71,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.nurbs import NurbsCurve, basis_functions, curvature, knot_vector, rational_derivatives
-from . import kernels as _eop_kernel
+from . import kernels
 from .problem import PlanningProblem
-from .rrt_star import FreeSpace
+from .validity import FreeSpace
 
 
 @dataclass(frozen=True)
@@ -109,7 +109,7 @@ class EOPParams:
     patience: int = 8  # generations without improvement (best feasible) before stopping; 0 = never
     tolerance: float = 1e-4  # an improvement of F_obj smaller than this is none
     control_spacing_mm: float | None = None  # subdivide raw-path edges longer than this (None: never)
-    use_numba: bool = True  # the compiled evaluation kernel (same arithmetic as the NumPy path)
+    use_numba: bool = True  # the compiled evaluation kernel; False: the NumPy reference (same arithmetic)
 
 
 def control_polygon(vertices: np.ndarray, degree: int = 3, max_spacing_mm: float | None = None) -> np.ndarray:
@@ -161,21 +161,21 @@ class Evaluator:
         # d_safe per sample, from the unit-weight curve (the margin is a profile along the
         # insertion, so its value at sample s barely moves when the weights do)
         self.required = free.required(unit.evaluate(self.u))
-        self.use_kernel = params.use_numba and _eop_kernel.HAVE_NUMBA
+        self.use_kernel = params.use_numba
         if self.use_kernel:
-            self.first, self.compact = _eop_kernel.compact_basis(self.basis, params.degree)
+            self.first, self.compact = kernels.compact_basis(self.basis, params.degree)
             self.P_c = np.ascontiguousarray(self.P)
 
     def samples(self, W: np.ndarray):
         """(points (T,S,3), kappa (T,S), speed (T,S), obstacle flags (T,S)) of weights (T,n)."""
         if self.use_kernel:
-            pts, kappa, speed, sc, inside = self.free.lookup.evaluate(W, self.P_c, self.first, self.compact)
+            pts, kappa, speed, sc, inside = kernels.evaluate(self.free.lookup, W, self.P_c, self.first, self.compact)
             return pts, kappa, speed, ~((sc >= self.required) & inside)
         d = rational_derivatives(self.basis, W, self.P)
         pts, d1, d2 = d[0], d[1], d[2]
         kappa = curvature(d1, d2)
         speed = np.linalg.norm(d1, axis=-1)
-        return pts, kappa, speed, ~self.free.points_free(pts, self.required)
+        return pts, kappa, speed, ~self.free.points_free_reference(pts, self.required)
 
     def evaluate(self, W: np.ndarray) -> dict:
         """Per-sample state and objective for weights ndarray(T, n)."""

@@ -17,48 +17,50 @@ Steps (thesis Fig. 3.1):
 4. the planner chosen by name (:func:`needlenav.planning.problem.get_planner`) plans each
    entry point, in ``workers`` processes (``workers=1`` runs in this process); the scene
    goes to each worker once (pool initialiser), not once per task;
-5. every returned path is verified again (:func:`..verify.verify_path`) — a path that
-   fails is a failure with its reason, never a candidate — and measured
-   (:func:`..metrics.path_metrics`);
+5. every returned path is verified again and measured (:func:`.evaluate.evaluate`:
+   :func:`.verify.verify_path`, :func:`.metrics.path_metrics`) — a path that fails is a
+   failure with its reason, never a candidate;
 6. candidates ranked by F_cost (ties: entry index), failures kept with their reasons.
 
-A worker process that dies (a crash in compiled code, the out-of-memory killer, a
-signal) breaks the process pool; the plan is then abandoned with a
-:class:`WorkerDiedError` that names the entry point that worker was planning — each
-worker writes its pid into a shared slot of the entry point it starts, and the dead one
-is told apart from the pool's other workers (which the executor then terminates with
-SIGTERM) by its exit code. When that cannot be decided, every entry point in flight is
-named.
+Entry points run as jobs of :func:`needlenav.jobs.runner.run_jobs` (``serial`` for one
+worker, else ``process`` with forked workers, the scene, planner and target sent once per
+worker by its initialiser). A worker process that dies (a crash in compiled code, the
+out-of-memory killer, a signal) breaks the pool; the plan is then abandoned with a
+:class:`WorkerDiedError` that names the entry point that worker was planning (the
+runner tells the dead worker from the others by its exit code; when that cannot be
+decided, every entry point in flight is named).
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
-import os
-import signal
 import time
 from typing import Callable
 
 import numpy as np
 
-from ..errors import BadInputError, NeedlenavError, NoFeasiblePathError
-from .cost import CostWeights
-from .metrics import path_metrics
+from ..errors import BadInputError
+from ..jobs import runner
+from ..scene.entry import entry_points
+from .evaluate import evaluate
+from .metrics import CostWeights
 from .plan import Candidate, Failure, Plan
-from .problem import NeedleSpec, PlanningProblem, get_planner
-from .verify import verify_path
+from .problem import NeedleSpec, PlanningProblem
+from .registry import get_planner
 
-_WORKER: dict = {}
+_WORKER: dict = {}  # what every job of a plan shares: set once per worker by _init_worker
 
 
-class WorkerDiedError(NeedlenavError):
+class WorkerDiedError(runner.WorkerDiedError):
     """A worker process died while planning; ``entry_indices``/``entries``: what it was planning."""
 
-    def __init__(self, message: str, entry_indices: tuple, entries: tuple):
-        super().__init__(message)
-        self.entry_indices = entry_indices
-        self.entries = entries
+    def __init__(self, died: runner.WorkerDiedError):
+        self.entry_indices = tuple(int(index) for index, _, _ in died.jobs)
+        self.entries = tuple(tuple(float(v) for v in entry) for _, entry, _ in died.jobs)
+        where = ", ".join(f"{i} at {_fmt(e)}" for i, e in zip(self.entry_indices, self.entries)) or "unknown"
+        what = "entry point" if len(self.entries) == 1 else "one of the entry points"
+        super().__init__(died.jobs, died.indices, died.exitcode,
+                         f"a worker process died{runner.exit_text(died.exitcode)} while planning {what} {where}; "
+                         "the plan was abandoned")
 
 
 def _fmt(p) -> str:
@@ -80,9 +82,9 @@ def check_query(scene, entry, target, needle: NeedleSpec, entry_radius_mm: float
     target = _as_point(target, "the target")
     r = float(entry_radius_mm)
     if not np.isfinite(r) or r < 0:
-        raise BadInputError(f"--entry-radius must be a finite number >= 0 mm, got {entry_radius_mm!r}")
+        raise BadInputError(f"entry_radius_mm must be a finite number >= 0 mm, got {entry_radius_mm!r}")
     if isinstance(max_entries, bool) or int(max_entries) != max_entries or int(max_entries) < 1:
-        raise BadInputError(f"--max-entries must be an integer >= 1, got {max_entries!r}")
+        raise BadInputError(f"max_entries must be an integer >= 1, got {max_entries!r}")
     if not bool(scene.obstacles.contains(target)):
         raise BadInputError(f"the target {_fmt(target)} lies outside the image volume")
     if not bool(scene.inside_workspace(target[None])[0]):
@@ -96,36 +98,22 @@ def check_query(scene, entry, target, needle: NeedleSpec, entry_radius_mm: float
     return entry, target
 
 
-def _init_worker(scene, planner_name, planner_options, needle, target, cost, started=None):
+def _init_worker(scene, planner_name, planner_options, needle, target, cost):
     _WORKER.update(scene=scene, planner=get_planner(planner_name, **planner_options), needle=needle,
-                   target=target, cost=cost, started=started)
+                   target=target, cost=cost)
 
 
-def _plan_one(index: int, entry: np.ndarray, seed_seq: np.random.SeedSequence) -> dict:
-    """Plan, verify and measure one entry point inside a worker. Plain data out."""
+def _plan_one(job: tuple) -> dict:
+    """Plan, verify and measure one entry point ``(index, entry, seed_seq)`` inside a worker. Plain data out."""
+    index, entry, seed_seq = job
     w = _WORKER
-    if w.get("started") is not None:
-        w["started"][index] = os.getpid()  # so a death of this process can be traced to this entry point
     problem = PlanningProblem(w["scene"], np.asarray(entry, float), np.asarray(w["target"], float), w["needle"])
-    planner = w["planner"]
-    t0 = time.perf_counter()
-    if np.linalg.norm(problem.entry - problem.target) < 1e-6:
-        return {"index": index, "entry": entry, "ok": False, "reason": "entry point coincides with the target",
-                "timing_s": {"total": 0.0}}
-    try:
-        result = planner.plan(problem, np.random.default_rng(seed_seq))
-    except NoFeasiblePathError as exc:
-        return {"index": index, "entry": entry, "ok": False, "reason": str(exc),
-                "timing_s": {"total": time.perf_counter() - t0}}
-    timing = dict(result.timing_s)
-    timing.setdefault("total", time.perf_counter() - t0)
-    ok, why = verify_path(problem, result.points, result.curve, check_curvature=planner.curvature_bounded)
-    if not ok:
-        return {"index": index, "entry": entry, "ok": False, "reason": f"verification failed: {why}",
-                "timing_s": timing}
-    metrics = path_metrics(problem, result.points, result.curve, w["cost"])
-    return {"index": index, "entry": entry, "ok": True, "points": np.asarray(result.points, float),
-            "curve": result.curve, "metrics": metrics, "timing_s": timing, "info": dict(result.info)}
+    ev = evaluate(problem, w["planner"], np.random.default_rng(seed_seq), w["cost"])
+    if not ev.ok:
+        reason = f"verification failed: {ev.reason}" if ev.failed_verification else ev.reason
+        return {"index": index, "entry": entry, "ok": False, "reason": reason, "timing_s": ev.timing_s}
+    return {"index": index, "entry": entry, "ok": True, "points": ev.points, "curve": ev.curve,
+            "metrics": ev.metrics, "timing_s": ev.timing_s, "info": ev.info}
 
 
 def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, entry_radius_mm: float = 10.0,
@@ -146,68 +134,29 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     entry, target = check_query(scene, entry, target, needle, entry_radius_mm, max_entries)
     get_planner(planner, **planner_options)  # unknown name -> BadInputError before any work
     if entry_points_override is None:
-        from ..scene.entry import entry_points
-
         eps = entry_points(scene, entry, entry_radius_mm, int(max_entries), needle.radius_mm, rng=seed)
     else:
         eps = np.asarray(entry_points_override, dtype=float).reshape(-1, 3)
     seeds = np.random.SeedSequence(int(seed)).spawn(len(eps))
-    init_args = (scene, planner, planner_options, needle, target, cost)
+    jobs = [(i, ep, seeds[i]) for i, ep in enumerate(eps)]
+    workers = min(max(1, int(workers)), len(eps))
     results: list[dict] = [None] * len(eps)
-    done = 0
-    workers = max(1, int(workers))
-    if workers == 1 or len(eps) == 1:
-        saved = dict(_WORKER)
-        try:
-            _init_worker(*init_args)
-            for i, ep in enumerate(eps):
-                results[i] = _plan_one(i, ep, seeds[i])
-                done += 1
-                if on_progress:
-                    on_progress(done, len(eps))
-        finally:
-            _WORKER.clear()
-            _WORKER.update(saved)
-    else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        started = ctx.Array("q", len(eps), lock=False)  # pid of the worker that started entry i (0: none)
-        with cf.ProcessPoolExecutor(max_workers=min(workers, len(eps)), mp_context=ctx,
-                                    initializer=_init_worker, initargs=(*init_args, started)) as pool:
-            futures = {pool.submit(_plan_one, i, ep, seeds[i]): i for i, ep in enumerate(eps)}
-            try:
-                for fut in cf.as_completed(futures):
-                    res = fut.result()
-                    results[res["index"]] = res
-                    done += 1
-                    if on_progress:
-                        on_progress(done, len(eps))
-            except cf.process.BrokenProcessPool:
-                raise _worker_died(pool, futures, started, results, eps) from None
+    saved = dict(_WORKER)  # the serial backend initialises this process: restored afterwards
+    try:
+        # one worker: this process; else forked workers (the scene is inherited, not pickled)
+        stream = runner.run_jobs(_plan_one, jobs, backend="serial" if workers == 1 else "process", workers=workers,
+                                 initializer=_init_worker, start_method="fork",
+                                 initargs=(scene, planner, planner_options, needle, target, cost))
+        for done, (_, res) in enumerate(stream, start=1):
+            results[res["index"]] = res
+            if on_progress:
+                on_progress(done, len(eps))
+    except runner.WorkerDiedError as died:
+        raise WorkerDiedError(died) from None
+    finally:
+        _WORKER.clear()
+        _WORKER.update(saved)
     return _assemble(scene, entry, target, needle, entry_radius_mm, planner, seed, results, t_start)
-
-
-def _worker_died(pool, futures, started, results, eps) -> WorkerDiedError:
-    """The error for a broken pool, naming the entry point(s) the dead worker was planning."""
-    for fut, i in futures.items():  # results that arrived before the break are not in doubt
-        if results[i] is None and fut.done() and not fut.cancelled() and fut.exception() is None:
-            results[i] = fut.result()
-    in_flight = [i for i in range(len(eps)) if started[i] and results[i] is None]
-    # exit codes of the pool's processes (a private attribute; without it every entry in flight is
-    # named). The executor terminates the survivors and joins them on its own thread: wait for that.
-    procs = dict(getattr(pool, "_processes", None) or {})
-    for proc in procs.values():
-        proc.join(timeout=5.0)
-    codes = {pid: proc.exitcode for pid, proc in procs.items()}
-    dead = [i for i in in_flight if codes.get(started[i]) not in (None, 0, -signal.SIGTERM)]
-    named = dead or in_flight
-    how = ""
-    if len(dead) == 1:
-        code = codes[started[dead[0]]]
-        how = f" (killed by signal {-code})" if code < 0 else f" (exit code {code})"
-    where = ", ".join(f"{i} at {_fmt(eps[i])}" for i in named) or "unknown"
-    what = "entry point" if len(named) == 1 else "one of the entry points"
-    return WorkerDiedError(f"a worker process died{how} while planning {what} {where}; the plan was abandoned",
-                           tuple(named), tuple(tuple(float(v) for v in eps[i]) for i in named))
 
 
 def _assemble(scene, entry, target, needle, radius, planner, seed, results, t_start) -> Plan:

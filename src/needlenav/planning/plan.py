@@ -1,4 +1,10 @@
-"""The result of planning an entry area: candidates (one per entry point with a path) and failures."""
+"""The result of planning an entry area: candidates (one per entry point with a path) and failures.
+
+plan.json (CONTRACTS §3) is this written out, by :mod:`needlenav.io.plan_json`, which also
+reads it back into these types. It keeps neither ``entry_index`` nor ``info`` nor a
+failure's ``timing_s``: in a plan read back, ``entry_index`` is the position in its list and
+``info`` is empty.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +15,8 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Candidate:
-    """The verified best path of one entry point."""
+    """The verified best path of one entry point; ``metrics`` has the keys of
+    :data:`needlenav.planning.metrics.METRIC_KEYS`."""
 
     entry_index: int
     entry: np.ndarray  # ndarray(3)

@@ -7,14 +7,11 @@ one entry point, the target and the needle — and a random generator, and retur
 pipeline, not the planner, verifies every returned path against the hard constraints
 (CONTRACTS §2), computes the metrics and ranks the entry area.
 
-Planners are chosen by name through :func:`get_planner`; the table maps names to the
-module and class that implement them, so a planner's dependencies (OMPL, numba) are
-imported only when it is used.
+Planners are chosen by name through :func:`needlenav.planning.registry.get_planner`.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -25,6 +22,18 @@ from ..scene import Scene
 
 KMAX_RANGE = (0.0, 1.0)  # mm^-1, open below, closed above (CONTRACTS §3)
 DIAMETER_RANGE = (0.0, 20.0)  # mm, open below, closed above
+_NEEDLE_LIMITS = {"kmax_per_mm": (KMAX_RANGE, "mm^-1"), "diameter_mm": (DIAMETER_RANGE, "mm")}
+
+
+def check_needle_value(field: str, value, name: str | None = None) -> float:
+    """``value`` as a float when it is a valid needle ``field`` ("kmax_per_mm": (0, 1] mm^-1,
+    "diameter_mm": (0, 20] mm); otherwise a BadInputError that names ``name`` (default: the
+    field; the command line passes its flag)."""
+    (lo, hi), unit = _NEEDLE_LIMITS[field]
+    v = float(value)
+    if not (np.isfinite(v) and lo < v <= hi):
+        raise BadInputError(f"{name or field} must lie in ({lo:g}, {hi:g}] {unit}, got {value}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -35,19 +44,12 @@ class NeedleSpec:
     diameter_mm: float = 2.5
 
     def __post_init__(self):
-        k, d = float(self.kmax_per_mm), float(self.diameter_mm)
-        if not (np.isfinite(k) and KMAX_RANGE[0] < k <= KMAX_RANGE[1]):
-            raise BadInputError(f"--kmax must lie in (0, 1] mm^-1, got {self.kmax_per_mm}")
-        if not (np.isfinite(d) and DIAMETER_RANGE[0] < d <= DIAMETER_RANGE[1]):
-            raise BadInputError(f"--diameter must lie in (0, 20] mm, got {self.diameter_mm}")
+        check_needle_value("kmax_per_mm", self.kmax_per_mm)
+        check_needle_value("diameter_mm", self.diameter_mm)
 
     @property
     def radius_mm(self) -> float:
         return self.diameter_mm / 2.0
-
-    @property
-    def min_bend_radius_mm(self) -> float:
-        return 1.0 / self.kmax_per_mm
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,28 +85,3 @@ class Planner(Protocol):
     curvature_bounded: bool  # False for A*: judged on length and clearance only
 
     def plan(self, problem: PlanningProblem, rng: np.random.Generator) -> PathResult: ...
-
-
-# name -> (module, class). Modules are imported lazily so optional extras stay optional.
-PLANNER_TABLE: dict[str, tuple[str, str]] = {
-    "ksv": ("needlenav.planning.planners.ksv", "KSVPlanner"),
-    "ellipsoidal": ("needlenav.planning.planners.ellipsoidal", "EllipsoidalPlanner"),
-    "rg-rrt": ("needlenav.planning.planners.rg_rrt", "RGRRTPlanner"),
-    "astar": ("needlenav.planning.planners.astar", "AStarPlanner"),
-    "ompl-rrtstar": ("needlenav.planning.planners.ompl_peers", "OMPLRRTStarPlanner"),
-    "ompl-bitstar": ("needlenav.planning.planners.ompl_peers", "OMPLBITStarPlanner"),
-    "ompl-informed-rrtstar": ("needlenav.planning.planners.ompl_peers", "OMPLInformedRRTStarPlanner"),
-    "ompl-vana": ("needlenav.planning.planners.ompl_peers", "OMPLVanaPlanner"),
-}
-
-
-def get_planner(name: str, **options) -> Planner:
-    """The planner called ``name`` (see PLANNER_TABLE), built with ``options``."""
-    if name not in PLANNER_TABLE:
-        raise BadInputError(f"unknown planner {name!r}; choose one of {', '.join(PLANNER_TABLE)}")
-    module_name, class_name = PLANNER_TABLE[name]
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise BadInputError(f"planner {name!r} needs an optional dependency that is missing: {exc}") from None
-    return getattr(module, class_name)(**options)

@@ -35,19 +35,19 @@ The RRT* (:func:`grow_raw_paths`), per iteration:
 
 TP is never a parent (no path passes through the target). An edge is free when every
 point on it, sampled at most ``edge_step_mm`` apart, has surface clearance >= the
-safety margin d_safe(q) and lies inside the workspace (see :class:`FreeSpace`).
+safety margin d_safe(q) and lies inside the workspace (see
+:class:`~needlenav.planning.validity.FreeSpace`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Protocol
 
 import numpy as np
-from scipy import ndimage
 
 from .problem import PlanningProblem
+from .validity import FreeSpace
 
 
 @dataclass(frozen=True)
@@ -76,83 +76,6 @@ class SampleStream(Protocol):
     def draw(self, rng: np.random.Generator) -> np.ndarray | None: ...
 
     def notify(self, event: TreeEvent) -> None: ...
-
-
-@dataclass(frozen=True, eq=False)
-class FreeSpace:
-    """Which points and straight edges the needle may occupy.
-
-    A point q is free when it lies in the workspace and its surface clearance is at least
-    d_safe(q) = min(margin_mm, slope * min(|q - EP|, |q - TP|)): a safety margin that
-    grows linearly with depth from the entry (our reading of the thesis's d_safe, which
-    "linearly increases as the insertion proceeds") and shrinks again into the target,
-    because the target itself need only have surface clearance >= 0. margin_mm = 0 gives
-    the plain contract test (surface clearance >= 0).
-    """
-
-    problem: PlanningProblem
-    margin_mm: float = 0.0
-    slope: float = 0.2
-
-    def required(self, points: np.ndarray) -> np.ndarray:
-        if self.margin_mm <= 0:
-            return np.zeros(np.shape(points)[:-1])
-        p = self.problem
-        depth = np.minimum(np.linalg.norm(points - p.entry, axis=-1), np.linalg.norm(points - p.target, axis=-1))
-        return np.minimum(self.margin_mm, self.slope * depth)
-
-    def surface_clearance_inside(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(surface clearance, inside workspace) at world points ndarray(...,3).
-
-        The same trilinear field and nearest-voxel mask test as ``Scene.surface_clearance``
-        and ``Scene.inside_workspace`` with one world->voxel transform instead of three
-        (the search and the EOP call this millions of times; verification uses the Scene's).
-        """
-        scene = self.problem.scene
-        pts = np.asarray(points, dtype=float)
-        flat = pts.reshape(-1, 3)
-        ijk = scene.obstacles.world_to_voxel(flat)
-        clearance = ndimage.map_coordinates(scene.clearance.clearance_grid, ijk.T, order=1, mode="nearest",
-                                            prefilter=False)
-        shape = np.asarray(scene.obstacles.shape)
-        inside = np.all((ijk >= -0.5) & (ijk <= shape - 0.5), axis=1)
-        if scene.brain is not None:
-            idx = np.clip(np.rint(ijk).astype(np.int64), 0, shape - 1)
-            inside &= np.asarray(scene.brain.data, dtype=bool)[idx[:, 0], idx[:, 1], idx[:, 2]]
-        sc = clearance - self.problem.needle.radius_mm
-        return sc.reshape(pts.shape[:-1]), inside.reshape(pts.shape[:-1])
-
-    @cached_property
-    def lookup(self):
-        """The compiled field lookup (numba), or None without numba."""
-        from . import kernels as _eop_kernel
-
-        if not _eop_kernel.HAVE_NUMBA:
-            return None
-        return _eop_kernel.FieldLookup(self.problem.scene, self.problem.needle.radius_mm)
-
-    def points_free(self, points: np.ndarray, required: np.ndarray | None = None) -> np.ndarray:
-        """bool ndarray(...) for world points ndarray(...,3) (``required``: precomputed d_safe)."""
-        if self.lookup is not None:
-            if required is None:
-                p = self.problem
-                return self.lookup.free_points_margin(points, p.entry, p.target, self.margin_mm, self.slope)
-            return self.lookup.free_points(points, required)
-        need = self.required(points) if required is None else required
-        sc, inside = self.surface_clearance_inside(points)
-        return (sc >= need) & inside
-
-    def edges_free(self, starts: np.ndarray, ends: np.ndarray, step_mm: float) -> np.ndarray:
-        """bool ndarray(E): is each straight edge starts[e] -> ends[e] free (sampled <= step apart)."""
-        starts = np.atleast_2d(starts)
-        ends = np.atleast_2d(ends)
-        if len(starts) == 0:
-            return np.zeros(0, dtype=bool)
-        longest = float(np.max(np.linalg.norm(ends - starts, axis=1)))
-        count = max(2, int(np.ceil(longest / step_mm)) + 1)
-        t = np.linspace(0.0, 1.0, count)
-        pts = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]
-        return self.points_free(pts).all(axis=1)
 
 
 def grid_points_in(region, scene, spacing_mm: float) -> np.ndarray:

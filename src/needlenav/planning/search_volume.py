@@ -41,17 +41,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.frames import chord_axis
+
 SQRT8 = math.sqrt(8.0)
-
-
-def _axis_frame(entry: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
-    entry = np.asarray(entry, dtype=float)
-    target = np.asarray(target, dtype=float)
-    d = target - entry
-    D = float(np.linalg.norm(d))
-    if D <= 0:
-        raise ValueError("entry and target coincide")
-    return d / D, D
 
 
 def _axial_radial(points: np.ndarray, entry: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +79,7 @@ class KinematicSearchVolume:
         """The KSV, or None when D >= sqrt(8) r and B does not exist (use a fallback region)."""
         entry = np.asarray(entry, dtype=float)
         target = np.asarray(target, dtype=float)
-        axis, D = _axis_frame(entry, target)
+        axis, D = chord_axis(entry, target)
         r = 1.0 / float(kmax_per_mm)
         b = b_centre(D, r)
         if b is None:
@@ -178,7 +170,7 @@ class EllipsoidRegion:
         return s <= 2.0 * self.semi_major_mm + 1e-9
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        axis, D = _axis_frame(self.entry, self.target)
+        axis, D = chord_axis(self.entry, self.target)
         a = self.semi_major_mm
         centre = (np.asarray(self.entry) + np.asarray(self.target)) / 2.0
         ends_a = centre - a * axis
@@ -212,7 +204,7 @@ class ArcLensRegion:
     name: str = "arc lens"
 
     def _geometry(self):
-        axis, D = _axis_frame(self.entry, self.target)
+        axis, D = chord_axis(self.entry, self.target)
         r = max(self.radius_mm, D / 2.0)
         return axis, D, r
 
@@ -233,24 +225,3 @@ class ArcLensRegion:
 
     def describe(self) -> str:
         return f"arc lens (radius {self.radius_mm:.1f} mm arcs through entry and target)"
-
-
-@dataclass(frozen=True, eq=False)
-class UnionRegion:
-    """Points in any of ``regions``."""
-
-    regions: tuple
-    name: str = "union"
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        out = self.regions[0].contains(points)
-        for r in self.regions[1:]:
-            out = out | r.contains(points)
-        return out
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        boxes = [r.bounds() for r in self.regions]
-        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
-
-    def describe(self) -> str:
-        return " + ".join(r.describe() for r in self.regions)

@@ -7,7 +7,8 @@ A path passes when
   lies inside the workspace (brain mask, or the volume) everywhere;
 - its curvature never exceeds k_max: for a curve (NURBS) the true curvature at parameters
   0.1 mm apart along it; for bare points the discrete (Menger) curvature of every three
-  consecutive points, 4 area / (product of the sides), which is exact on circular arcs.
+  consecutive points, 4 area / (product of the sides), which is exact on circular arcs
+  (:mod:`needlenav.geometry.polyline`).
   Planners that are not curvature-bounded (A*) are checked without it.
 """
 
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.polyline import densify, menger_curvature, segment_lengths
 from .problem import PlanningProblem
 
 VERIFY_STEP_MM = 0.1
@@ -32,30 +34,6 @@ class Verification:
 
     def __iter__(self):  # ok, reason = verify_path(...)
         return iter((self.ok, self.reason))
-
-
-def densify(points: np.ndarray, step_mm: float = VERIFY_STEP_MM) -> np.ndarray:
-    """ndarray(M,3): the polyline through ``points`` with samples at most ``step_mm`` apart."""
-    points = np.asarray(points, dtype=float)
-    seg = np.diff(points, axis=0)
-    lengths = np.linalg.norm(seg, axis=1)
-    counts = np.maximum(1, np.ceil(lengths / step_mm).astype(int))
-    starts = np.repeat(points[:-1], counts, axis=0)
-    dirs = np.repeat(seg, counts, axis=0)
-    t = np.concatenate([np.arange(c) / c for c in counts])
-    return np.concatenate([starts + t[:, None] * dirs, points[-1:]])
-
-
-def menger_curvature(points: np.ndarray) -> np.ndarray:
-    """ndarray(N-2): curvature of the circle through each three consecutive points (mm^-1)."""
-    a = points[1:-1] - points[:-2]
-    b = points[2:] - points[1:-1]
-    c = points[2:] - points[:-2]
-    area2 = np.linalg.norm(np.cross(a, b), axis=1)  # twice the triangle area
-    denom = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) * np.linalg.norm(c, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k = 2.0 * area2 / denom
-    return np.where(denom > 0, k, 0.0)
 
 
 def path_curvature(points: np.ndarray, curve=None, step_mm: float = VERIFY_STEP_MM) -> np.ndarray:
@@ -84,10 +62,10 @@ def verify_path(problem: PlanningProblem, points: np.ndarray, curve=None, check_
         return Verification(False, f"path does not start at the entry point {_fmt(problem.entry)}")
     if np.linalg.norm(pts[-1] - problem.target) > END_TOLERANCE_MM:
         return Verification(False, f"path does not end at the target {_fmt(problem.target)}")
-    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    spacing = segment_lengths(pts)
     if spacing.max() > MAX_POINT_SPACING_MM + 1e-9:
         return Verification(False, f"points are {spacing.max():.3f} mm apart (more than {MAX_POINT_SPACING_MM} mm)")
-    dense = densify(pts)
+    dense = densify(pts, VERIFY_STEP_MM)
     inside = problem.scene.inside_workspace(dense)
     if not inside.all():
         return Verification(False, f"path leaves the workspace at {_fmt(dense[np.argmin(inside)])}")

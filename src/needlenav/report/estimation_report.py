@@ -32,56 +32,40 @@ rows is bad input rather than silently interpolated.
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
 
 from .. import __version__
 from ..errors import BadInputError
+from ..estimation.data import InsertionLog, PoseTrack
+from ..estimation.metrics import position_error
+from ..geometry import polyline
+from ..geometry.rotations import orientation_error_deg, quaternion_to_matrix, wrap_deg
+from ..io.estimate_csv import read_track
+from ..io.insertion_log import read_insertion_log
 from . import figures as F
 from .html import Figure, Section, facts, note, render_page, table
 
 SEGMENT_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2")
-REQUIRED_EST_COLUMNS = ("t", "1_x", "1_qw", "1_roll_deg", "1_pos_std_mm")
-
-
-def _header(path: Path) -> list[str]:
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            row = next(csv.reader(fh), [])
-    except UnicodeDecodeError:
-        raise BadInputError(f"{path}: not a text CSV file") from None
-    except OSError as exc:
-        raise BadInputError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    return [h.strip() for h in row]
-
-
-def looks_like_estimate(path: str | Path) -> bool:
-    """True when the CSV's header has the estimate columns of CONTRACTS §4."""
-    header = set(_header(Path(path)))
-    return all(c in header for c in REQUIRED_EST_COLUMNS)
 
 
 @dataclass(frozen=True, eq=False)
 class EstimationData:
-    est: object  # io.estimate_csv.PoseTrack
-    truth: object | None
-    log: object | None  # io.insertion_log.InsertionLog
+    est: PoseTrack
+    truth: PoseTrack | None
+    log: InsertionLog | None
     depth: np.ndarray  # ndarray(T): the x axis of every plot
     depth_label: str
     path: Path
 
 
-def _read_track(path: Path, truth: bool):
-    from ..io.estimate_csv import read_track
-
-    try:
-        track = read_track(path, truth=truth)
-    except UnicodeDecodeError:
-        raise BadInputError(f"{path}: not a text CSV file") from None
+def _read_track(path: Path, truth: bool) -> PoseTrack:
+    track = read_track(path, truth=truth)
     if len(track.t) < 2:
         raise BadInputError(f"{path}: fewer than two rows")
     if not np.all(np.isfinite(track.t)) or np.any(np.diff(track.t) <= 0):
@@ -111,15 +95,13 @@ def load_estimation(est_path: str | Path) -> EstimationData:
     log, log_rows_match = None, False
     log_path = folder / "log.csv"
     if log_path.is_file():
-        from ..io.insertion_log import read_insertion_log
-
         log = read_insertion_log(log_path, est.n_segments)
         log_rows_match = _same_rows(log.t, est.t)  # a log of other rows still shows its sensor samples
     if log_rows_match:
         rear = np.min(log.lengths, axis=1)
         depth, label = rear - rear[0], "insertion depth (mm, rear segment encoder)"
     elif truth is not None:
-        depth, label = F.arc_length(truth.position[:, 0]), "insertion depth (mm, along the true tip track)"
+        depth, label = polyline.cumulative_length(truth.position[:, 0]), "insertion depth (mm, along the true tip track)"
     else:
         depth, label = est.t - est.t[0], "time (s)"
     return EstimationData(est=est, truth=truth, log=log, depth=depth, depth_label=label, path=est_path)
@@ -128,37 +110,12 @@ def load_estimation(est_path: str | Path) -> EstimationData:
 # ------------------------------------------------------------------------ quantities
 
 
-def rotation_matrices(quaternion: np.ndarray) -> np.ndarray:
-    """ndarray(...,3,3) from scalar-first unit quaternions ndarray(...,4) (normalised here)."""
-    q = np.asarray(quaternion, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=-2)
-
-
 def heading_deg(quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(yaw, pitch) in degrees of the tip frame's x axis (the direction of travel)."""
-    axis = rotation_matrices(quaternion)[..., :, 0]
+    axis = quaternion_to_matrix(quaternion)[..., :, 0]
     yaw = np.degrees(np.arctan2(axis[..., 1], axis[..., 0]))
     pitch = np.degrees(np.arcsin(np.clip(axis[..., 2], -1, 1)))
     return yaw, pitch
-
-
-def orientation_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
-    """Geodesic angle (degrees) between two rotations, 2 acos |<q1, q2>|."""
-    a = q_est / np.linalg.norm(q_est, axis=-1, keepdims=True)
-    b = q_true / np.linalg.norm(q_true, axis=-1, keepdims=True)
-    dot = np.abs(np.sum(a * b, axis=-1))
-    return np.degrees(2 * np.arccos(np.clip(dot, 0, 1)))
-
-
-def wrap_deg(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-180, 180]."""
-    return -((-np.asarray(angle) + 180.0) % 360.0 - 180.0)
 
 
 def _nan_stat(fn, values):
@@ -174,7 +131,7 @@ def summary_rows(data: EstimationData) -> list[list[str]]:
         std = est.pos_std_mm[:, i]
         row = [f"segment {i + 1}", f"{_nan_stat(np.median, std):.3g}"]
         if truth is not None:
-            err = np.linalg.norm(est.position[:, i] - truth.position[:, i], axis=1)
+            err = position_error(est.position[:, i], truth.position[:, i])
             ori = orientation_error_deg(est.quaternion[:, i], truth.quaternion[:, i])
             roll = np.abs(wrap_deg(est.roll_deg[:, i] - truth.roll_deg[:, i]))
             finite = np.isfinite(err) & np.isfinite(std)
@@ -191,8 +148,6 @@ def summary_rows(data: EstimationData) -> list[list[str]]:
 
 
 def _band(fig, x, lo, hi, colour, row, col, name, show):
-    import plotly.graph_objects as go
-
     rgb = (F.hex_to_rgb(colour) * 255).astype(int)
     fill = f"rgba({rgb[0]},{rgb[1]},{rgb[2]},0.18)"
     fig.add_trace(go.Scatter(x=x, y=hi, mode="lines", line=dict(width=0), hoverinfo="skip", showlegend=False,
@@ -202,9 +157,6 @@ def _band(fig, x, lo, hi, colour, row, col, name, show):
 
 
 def position_figure(data: EstimationData):
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
     est, truth, x = data.est, data.truth, data.depth
     n = est.n_segments
     fig = make_subplots(rows=n, cols=3, shared_xaxes=True, vertical_spacing=0.06 if n <= 2 else 0.035,
@@ -235,15 +187,12 @@ def position_figure(data: EstimationData):
 
 def error_figure(data: EstimationData):
     """|e| and 2 sqrt(trace P) per segment; orientation and torsion errors (truth only)."""
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
     est, truth, x = data.est, data.truth, data.depth
     fig = make_subplots(rows=1, cols=3, horizontal_spacing=0.07, subplot_titles=(
         "position error |p̂ − p| and 2σ", "orientation error (geodesic)", "torsion error φ̂ − φ"))
     for i in range(est.n_segments):
         colour = SEGMENT_COLOURS[i % len(SEGMENT_COLOURS)]
-        err = np.linalg.norm(est.position[:, i] - truth.position[:, i], axis=1)
+        err = position_error(est.position[:, i], truth.position[:, i])
         fig.add_trace(go.Scatter(x=x, y=err, mode="lines", line=dict(color=colour, width=1.6),
                                  name=f"segment {i + 1}", legendgroup=f"s{i}",
                                  hovertemplate="%{y:.3f} mm<extra>|e|</extra>"), row=1, col=1)
@@ -270,9 +219,6 @@ def error_figure(data: EstimationData):
 
 def orientation_figure(data: EstimationData):
     """Heading (yaw, pitch) and torsion per segment over depth, estimate against truth."""
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
     est, truth, x = data.est, data.truth, data.depth
     n = est.n_segments
     fig = make_subplots(rows=n, cols=3, shared_xaxes=True, vertical_spacing=0.06 if n <= 2 else 0.035,
@@ -306,8 +252,6 @@ def orientation_figure(data: EstimationData):
 
 def needle_figure(data: EstimationData, frame_mm: float = 4.0):
     """The reconstructed needle in 3D (tracker frame, mm)."""
-    import plotly.graph_objects as go
-
     est, truth, log = data.est, data.truth, data.log
     aspect, stretch = _aspect(est.position)
     traces = []
@@ -338,7 +282,7 @@ def needle_figure(data: EstimationData, frame_mm: float = 4.0):
         last = np.flatnonzero(np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(est.quaternion[:, i]), axis=1))
         if last.size:
             r = last[-1]
-            R = rotation_matrices(est.quaternion[r, i])
+            R = quaternion_to_matrix(est.quaternion[r, i])
             for a, axis_colour in enumerate(("#e41a1c", "#4daf4a", "#377eb8")):
                 end = p[r] + frame_mm * R[:, a] / stretch
                 traces.append(go.Scatter3d(x=[p[r, 0], end[0]], y=[p[r, 1], end[1]], z=[p[r, 2], end[2]],

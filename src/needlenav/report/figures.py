@@ -71,10 +71,6 @@ class Mesh:
     normals: np.ndarray
     step: int
 
-    @property
-    def n_faces(self) -> int:
-        return int(len(self.faces))
-
 
 def surface_mesh(mask: np.ndarray, affine: np.ndarray, max_faces: int = 60000,
                  smooth_sigma_vox: float = 0.8, max_step: int = 8) -> Mesh | None:
@@ -155,10 +151,6 @@ class WorldSlice:
     spacing: float
     values: np.ndarray
 
-    @property
-    def axes(self) -> tuple[int, int, int]:
-        return PLANES[self.plane]
-
 
 def world_bounds(volume: Volume) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) ndarray(3): the world box spanned by the voxel centres."""
@@ -235,51 +227,3 @@ def png_data_uri(rgb: np.ndarray, flip_rows: bool = True) -> str:
     buf = io.BytesIO()
     img.save(buf, format="PNG", optimize=True)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def arc_length(points: np.ndarray) -> np.ndarray:
-    """ndarray(N): cumulative arc length (mm) along a polyline ndarray(N,3)."""
-    points = np.asarray(points, dtype=float)
-    if len(points) == 0:
-        return np.zeros(0)
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def resample_polyline(points: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """(s, pts): the polyline resampled every ``step_mm`` of arc length (last point kept)."""
-    s = arc_length(points)
-    if len(points) < 2 or s[-1] == 0:
-        return s[:1], np.asarray(points, dtype=float)[:1]
-    n = int(np.ceil(s[-1] / step_mm)) + 1
-    grid = np.linspace(0.0, s[-1], n)
-    pts = np.stack([np.interp(grid, s, np.asarray(points)[:, a]) for a in range(3)], axis=1)
-    return grid, pts
-
-
-def discrete_curvature(points: np.ndarray, window_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
-    """(s, kappa): curvature (mm^-1) of a polyline by the Menger formula.
-
-    The polyline is resampled every 0.25 mm of arc length and, at each sample, the circle
-    through the samples ``window_mm`` before and after it gives
-    kappa = 4 * area(a, b, c) / (|ab| |bc| |ca|). The window trades resolution for
-    robustness against the rounding of stored coordinates (a bend of 0.014 mm^-1 moves
-    the middle point of a 4 mm chord by only 0.028 mm). Within one window of an end the
-    nearest full-window value is held.
-    A sharp corner (a piece-wise linear path) shows as a spike of about 2 sin(theta/2) / window.
-    """
-    step = 0.25
-    s, pts = resample_polyline(points, step)
-    n = len(pts)
-    if n < 3:
-        return s, np.zeros(n)
-    m = max(1, int(round(window_mm / step)))
-    m = min(m, (n - 1) // 2)
-    # within one window of an end there is no symmetric circle: those samples hold the
-    # value of the first (last) sample that has one
-    centre = np.clip(np.arange(n), m, n - 1 - m)
-    a, b, c = pts[centre - m], pts[centre], pts[centre + m]
-    ab, bc, ca = b - a, c - b, a - c
-    cross = np.linalg.norm(np.cross(ab, -ca), axis=1)  # = 2 * area
-    denom = np.linalg.norm(ab, axis=1) * np.linalg.norm(bc, axis=1) * np.linalg.norm(ca, axis=1)
-    kappa = np.where(denom > 0, 2.0 * cross / np.maximum(denom, 1e-300), 0.0)
-    return s, kappa

@@ -15,6 +15,8 @@ import html
 import json
 from dataclasses import dataclass, field
 
+from plotly.offline import get_plotlyjs
+
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 0 auto;
        max-width: 1360px; padding: 12px 20px 40px; color: #1d1d1f; background: #fff; }
@@ -84,8 +86,6 @@ def note(text: str) -> Html:
 
 
 def _plotly_js() -> str:
-    from plotly.offline import get_plotlyjs
-
     # a literal "</script>" inside the bundle would end the script element early
     return get_plotlyjs().replace("</script>", "<\\/script>")
 

@@ -1,8 +1,9 @@
 """The planning report: what a surgeon looks at to choose among the candidate paths.
 
-``planning_report_html(plan_dir)`` reads ``plan_dir/plan.json`` (CONTRACTS §3), reloads
-the scene it names (``"scene": {"source": "mni" | path, "brain": path | null}``) and
-returns one self-contained HTML page with
+``planning_report_html(plan_dir)`` reads ``plan_dir/plan.json`` (CONTRACTS §3) with the
+one plan.json reader, :func:`needlenav.io.plan_json.read_plan_json`, reloads the scene it
+names (``"scene": {"source": "mni" | path, "brain": path | null}``) and returns one
+self-contained HTML page with
 
 1. the query, the needle and the outcome (candidates, failures, time);
 2. an interactive 3D view: the workspace surface (brain mask; the volume's box without
@@ -19,7 +20,7 @@ returns one self-contained HTML page with
    contract's own collision rule — so its minimum is the verifier's d_min. The curvature
    is the NURBS's true curvature |C' × C''| / |C'|³ when plan.json carries the curve,
    and otherwise (piece-wise linear planners such as A*) the discrete Menger curvature of
-   the polyline (see :func:`figures.discrete_curvature`);
+   the polyline (see :func:`needlenav.geometry.polyline.windowed_curvature`);
 5. three orthogonal slices through the target (axial, coronal, sagittal) with the
    obstacle classes over the T1 (``mni``) or over the brain mask, and the best path's
    trace: its projection onto the plane dotted, the part within ±2 mm of the plane solid.
@@ -30,206 +31,61 @@ folder, as ``needlenav plan`` received them), then relative to the plan's folder
 
 from __future__ import annotations
 
-import json
-import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import plotly.graph_objects as go
+from plotly.colors import sample_colorscale
+from plotly.subplots import make_subplots
 
 from .. import __version__
 from ..errors import BadInputError
+from ..geometry import polyline
+from ..io.plan_json import read_plan_json
+from ..planning.plan import Candidate, Plan
+from ..scene.loading import load_scene
+from ..scene.mni import mni_t1
 from . import figures as F
 from .html import Figure, Html, Section, esc, facts, note, render_page, table
 
-METRIC_KEYS = ("length_mm", "normalized_length_pct", "d_min_mm", "d_mean_mm", "k_max_per_mm", "cost")
 TRACE_SLAB_MM = 2.0
 
 
-# ------------------------------------------------------------------------ plan.json
-
-
-@dataclass(frozen=True, eq=False)
-class Candidate:
-    entry: np.ndarray
-    target: np.ndarray
-    points: np.ndarray  # ndarray(N,3)
-    curve: dict | None
-    metrics: dict
-    timing_s: dict
-
-
-@dataclass(frozen=True, eq=False)
-class PlanView:
-    """The parts of plan.json the report shows (world RAS mm)."""
-
-    path: Path
-    entry: np.ndarray
-    entry_radius_mm: float
-    target: np.ndarray
-    planner: str
-    seed: object
-    kmax_per_mm: float
-    diameter_mm: float
-    source: str
-    brain: str | None
-    labels: dict
-    voxel_size_mm: list
-    candidates: tuple
-    failures: tuple  # ((entry ndarray(3), reason str), ...)
-    best: int | None
-    total_s: float | None
-
-
-def _point(value, where: str) -> np.ndarray:
-    try:
-        p = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise BadInputError(f"{where} must be three numbers [x, y, z], got {value!r}") from None
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise BadInputError(f"{where} must be three finite numbers [x, y, z], got {value!r}")
-    return p
-
-
-def _number(value, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise BadInputError(f"{where} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _get(obj, key, where):
-    if not isinstance(obj, dict) or key not in obj:
-        raise BadInputError(f"{where}: missing key {key!r}")
-    return obj[key]
-
-
-def _voxel_size(value, name: str) -> list:
-    if value is None:
-        return []
-    if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise BadInputError(f"{name}: scene.voxel_size_mm must be a list of numbers, got {value!r}")
-    return list(value)
-
-
-def read_plan_view(path: str | Path) -> PlanView:
-    """Read and check ``plan.json``; a BadInputError names the file and the offending key."""
-    path = Path(path)
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise BadInputError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise BadInputError(f"{path}: not a text file (expected plan.json)") from None
-    except json.JSONDecodeError as exc:
-        raise BadInputError(f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
-    name = str(path)
-    if not isinstance(obj, dict):
-        raise BadInputError(f"{name}: expected a JSON object, got {type(obj).__name__}")
-    query = _get(obj, "query", name)
-    needle = _get(obj, "needle", name)
-    scene = _get(obj, "scene", name)
-    candidates_raw = _get(obj, "candidates", name)
-    if not isinstance(candidates_raw, list):
-        raise BadInputError(f"{name}: 'candidates' must be a list")
-    candidates = []
-    for c, cand in enumerate(candidates_raw):
-        where = f"{name}: candidates[{c}]"
-        pts = _get(cand, "points", where)
-        try:
-            points = np.asarray(pts, dtype=float)
-        except (TypeError, ValueError):
-            raise BadInputError(f"{where}.points must be a list of [x, y, z]") from None
-        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 2 or not np.all(np.isfinite(points)):
-            raise BadInputError(f"{where}.points must be at least two finite [x, y, z], got shape {points.shape}")
-        metrics_raw = _get(cand, "metrics", where)
-        metrics = {k: _number(_get(metrics_raw, k, f"{where}.metrics"), f"{where}.metrics.{k}") for k in METRIC_KEYS}
-        curve = cand.get("curve")
-        if curve is not None and (not isinstance(curve, dict) or curve.get("type") != "nurbs"):
-            raise BadInputError(f"{where}.curve must be a NURBS object with \"type\": \"nurbs\"")
-        candidates.append(Candidate(
-            entry=_point(_get(cand, "entry", where), f"{where}.entry"),
-            target=_point(_get(cand, "target", where), f"{where}.target"),
-            points=points, curve=curve, metrics=metrics,
-            timing_s=cand.get("timing_s") if isinstance(cand.get("timing_s"), dict) else {}))
-    failures = []
-    failures_raw = obj.get("failures", []) or []
-    if not isinstance(failures_raw, list):
-        raise BadInputError(f"{name}: 'failures' must be a list")
-    for f, fail in enumerate(failures_raw):
-        where = f"{name}: failures[{f}]"
-        failures.append((_point(_get(fail, "entry", where), f"{where}.entry"), str(fail.get("reason", ""))))
-    best = obj.get("best")
-    if best is not None:
-        if isinstance(best, bool) or not isinstance(best, int) or not 0 <= best < len(candidates):
-            raise BadInputError(f"{name}: 'best' must index candidates (0..{len(candidates) - 1}) or be null, got {best!r}")
-    elif candidates:
-        raise BadInputError(f"{name}: 'best' is null but there are {len(candidates)} candidates")
-    source = _get(scene, "source", f"{name}: scene")
-    if not isinstance(source, str) or not source:
-        raise BadInputError(f"{name}: scene.source must be \"mni\" or a path, got {source!r}")
-    brain = scene.get("brain")
-    if brain is not None and not isinstance(brain, str):
-        raise BadInputError(f"{name}: scene.brain must be a path or null, got {brain!r}")
-    labels = scene.get("labels") or {}
-    if not isinstance(labels, dict):
-        raise BadInputError(f"{name}: scene.labels must be an object {{\"1\": \"name\"}}")
-    total = obj.get("timing_s", {}).get("total") if isinstance(obj.get("timing_s"), dict) else None
-    return PlanView(
-        path=path,
-        entry=_point(_get(query, "entry", f"{name}: query"), f"{name}: query.entry"),
-        entry_radius_mm=_number(_get(query, "entry_radius_mm", f"{name}: query"), f"{name}: query.entry_radius_mm"),
-        target=_point(_get(query, "target", f"{name}: query"), f"{name}: query.target"),
-        planner=str(query.get("planner", "?")),
-        seed=query.get("seed"),
-        kmax_per_mm=_number(_get(needle, "kmax_per_mm", f"{name}: needle"), f"{name}: needle.kmax_per_mm"),
-        diameter_mm=_number(_get(needle, "diameter_mm", f"{name}: needle"), f"{name}: needle.diameter_mm"),
-        source=source,
-        brain=brain,
-        labels={str(k): str(v) for k, v in labels.items()},
-        voxel_size_mm=_voxel_size(scene.get("voxel_size_mm"), name),
-        candidates=tuple(candidates),
-        failures=tuple(failures),
-        best=best,
-        total_s=float(total) if isinstance(total, (int, float)) else None,
-    )
+def _query_point(plan: Plan, key: str) -> np.ndarray:
+    """The query's ``entry`` (EP0) or ``target`` (TP), world RAS mm."""
+    return np.asarray(plan.query[key], dtype=float)
 
 
 # ------------------------------------------------------------------------ the scene
 
 
-def _resolve(path_text: str, plan_dir: Path, what: str) -> Path:
+def _resolve(path_text: str, plan_path: Path, what: str) -> Path:
     p = Path(path_text).expanduser()
-    for candidate in ([p] if p.is_absolute() else [p, plan_dir / p]):
+    for candidate in ([p] if p.is_absolute() else [p, plan_path.parent / p]):
         if candidate.exists():
             return candidate
-    raise BadInputError(f"{plan_dir / 'plan.json'}: the {what} {path_text!r} named in scene does not exist")
+    raise BadInputError(f"{plan_path}: the {what} {path_text!r} named in scene does not exist")
 
 
-def load_plan_scene(plan: PlanView):
-    """(scene, background Volume or None): the scene plan.json names, and an image to show under it."""
-    from ..scene.loading import load_scene
-
-    plan_dir = plan.path.parent
-    if plan.source == "mni":
-        from ..scene.mni import mni_t1
-
+def load_plan_scene(plan: Plan, plan_path: Path):
+    """(scene, background Volume or None): the scene that ``plan`` (read from ``plan_path``)
+    names, and an image to show under it."""
+    source, brain = plan.scene["source"], plan.scene["brain"]
+    if source == "mni":
         scene = load_scene(builtin="mni")
         background = mni_t1()
     else:
-        obstacles = _resolve(plan.source, plan_dir, "obstacle label map")
-        brain = _resolve(plan.brain, plan_dir, "brain mask") if plan.brain else None
+        obstacles = _resolve(source, plan_path, "obstacle label map")
+        brain = _resolve(brain, plan_path, "brain mask") if brain else None
         scene = load_scene(obstacles=obstacles, brain=brain)
         background = None
-    if plan.labels:
-        scene = replace(scene, labels=dict(plan.labels))
+    if plan.scene["labels"]:
+        scene = replace(scene, labels=dict(plan.scene["labels"]))
     return scene, background
 
 
 # ------------------------------------------------------------------------ figures
-
-
-def _fmt(v, digits=3) -> str:
-    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}g}"
 
 
 def _xyz(p) -> str:
@@ -246,16 +102,12 @@ def _hover(rank: int, c: Candidate, best: bool) -> str:
 
 
 def _cost_colours(costs: np.ndarray) -> tuple[list[str], float, float]:
-    from plotly.colors import sample_colorscale
-
     lo, hi = float(np.min(costs)), float(np.max(costs))
     span = hi - lo if hi > lo else 1.0
     return sample_colorscale("Viridis", list((costs - lo) / span)), lo, hi
 
 
 def _mesh_trace(mesh: F.Mesh, colour: str, name: str, opacity: float, hover: str | None = None):
-    import plotly.graph_objects as go
-
     v, f = mesh.vertices, mesh.faces
     return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
                      color=colour, opacity=opacity, name=name, showlegend=True, flatshading=False,
@@ -277,10 +129,9 @@ def _side_view(outward: np.ndarray, along: np.ndarray, distance: float = 1.5) ->
     return distance * (np.cos(elevation) * horizontal + np.array([0.0, 0.0, np.sin(elevation)]))
 
 
-def view3d_figure(plan: PlanView, scene, face_budget: int = 60000):
+def view3d_figure(plan: Plan, scene, face_budget: int = 60000):
     """The interactive 3D scene (see the module docstring, item 2)."""
-    import plotly.graph_objects as go
-
+    entry, target, radius = _query_point(plan, "entry"), _query_point(plan, "target"), plan.query["entry_radius_mm"]
     traces = []
     workspace = scene.workspace_mask
     surface = F.surface_mesh(workspace, scene.obstacles.affine, max_faces=face_budget)
@@ -298,18 +149,18 @@ def view3d_figure(plan: PlanView, scene, face_budget: int = 60000):
             superficial = any(key in name.lower() for key in ("vessel", "csf"))
             traces.append(_mesh_trace(mesh, colours[value], f"{name} (label {value})",
                                       0.25 if superficial else 0.9, hover=name))
-    if surface is not None and plan.entry_radius_mm > 0:
-        patch = F.patch_within(surface, plan.entry, plan.entry_radius_mm)
+    if surface is not None and radius > 0:
+        patch = F.patch_within(surface, entry, radius)
         if patch is not None:
-            traces.append(_mesh_trace(patch, "#35c759", f"entry area (r = {plan.entry_radius_mm:g} mm)", 0.6))
+            traces.append(_mesh_trace(patch, "#35c759", f"entry area (r = {radius:g} mm)", 0.6))
     cands = plan.candidates
     if cands:
         costs = np.array([c.metrics["cost"] for c in cands])
         line_colours, lo, hi = _cost_colours(costs)
-        order = [i for i in range(len(cands)) if i != plan.best] + ([plan.best] if plan.best is not None else [])
+        order = list(range(1, len(cands))) + [0]  # the best (first) drawn last, on top
         for i in order:
             c = cands[i]
-            is_best = i == plan.best
+            is_best = i == 0
             pts = c.points
             traces.append(go.Scatter3d(
                 x=pts[:, 0], y=pts[:, 1], z=pts[:, 2], mode="lines",
@@ -327,25 +178,25 @@ def view3d_figure(plan: PlanView, scene, face_budget: int = 60000):
             text=[f"#{i + 1}" for i in range(len(cands))],
             hovertemplate="entry point %{text}<br>(%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
     if plan.failures:
-        fe = np.array([f[0] for f in plan.failures])
+        fe = np.array([f.entry for f in plan.failures])
         traces.append(go.Scatter3d(
             x=fe[:, 0], y=fe[:, 1], z=fe[:, 2], mode="markers", name="entry points (no feasible path)",
             marker=dict(size=4, color="#555555", symbol="x"),
-            text=[esc(f[1]) for f in plan.failures],
+            text=[esc(f.reason) for f in plan.failures],
             hovertemplate="no feasible path: %{text}<br>(%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
     traces.append(go.Scatter3d(
-        x=[plan.target[0]], y=[plan.target[1]], z=[plan.target[2]], mode="markers", name="target (TP)",
+        x=[target[0]], y=[target[1]], z=[target[2]], mode="markers", name="target (TP)",
         marker=dict(size=7, color="#ff3b30", symbol="diamond", line=dict(color="#000", width=1)),
         hovertemplate="target (%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
     traces.append(go.Scatter3d(
-        x=[plan.entry[0]], y=[plan.entry[1]], z=[plan.entry[2]], mode="markers", name="query entry (EP₀)",
+        x=[entry[0]], y=[entry[1]], z=[entry[2]], mode="markers", name="query entry (EP₀)",
         marker=dict(size=6, color="#35c759", symbol="circle-open", line=dict(width=3)),
         hovertemplate="query entry EP₀ (%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
     # look at the paths side on: from the side of the entry point, perpendicular to the
     # entry-target line, a little from above
     lo_b, hi_b = F.world_bounds(scene.obstacles)
     centre = 0.5 * (lo_b + hi_b)
-    eye = _side_view(plan.entry - centre, plan.target - plan.entry)
+    eye = _side_view(entry - centre, target - entry)
     fig = go.Figure(traces)
     fig.update_layout(
         template="plotly_white", height=720, margin=dict(l=0, r=0, t=10, b=0),
@@ -357,36 +208,29 @@ def view3d_figure(plan: PlanView, scene, face_budget: int = 60000):
     return fig, colours
 
 
-def best_path_profiles(plan: PlanView, scene) -> dict:
+def best_path_profiles(plan: Plan, scene) -> dict:
     """Clearance and curvature along the best path's arc length (see item 4 of the module docstring).
 
     Returns ``{"s_clear", "surface_clearance", "s_curv", "curvature", "curvature_source"}``.
     """
-    best = plan.candidates[plan.best]
-    s, pts = F.resample_polyline(best.points, 0.1)
-    clearance = scene.clearance.surface_clearance(pts, plan.diameter_mm / 2.0)
+    best = plan.best
+    s, pts = polyline.resample(best.points, 0.1)
+    clearance = scene.clearance.surface_clearance(pts, float(plan.needle["diameter_mm"]) / 2.0)
     if best.curve is not None:
-        from ..geometry.nurbs import NurbsCurve
-
-        try:
-            curve = NurbsCurve.from_dict(best.curve)
-            u = curve.arc_length_parameters(0.25)
-            s_curv = F.arc_length(curve.evaluate(u))
-            kappa = curve.curvature(u)
-            source = "curvature of the NURBS curve |C′×C″|/|C′|³"
-        except (KeyError, ValueError, TypeError, IndexError) as exc:
-            raise BadInputError(f"{plan.path}: candidates[{plan.best}].curve is not a valid NURBS: {exc}") from None
+        curve = best.curve
+        u = curve.arc_length_parameters(0.25)
+        s_curv = polyline.cumulative_length(curve.evaluate(u))
+        kappa = curve.curvature(u)
+        source = "curvature of the NURBS curve |C′×C″|/|C′|³"
     else:
-        s_curv, kappa = F.discrete_curvature(best.points)
+        s_curv, kappa = polyline.windowed_curvature(best.points)
         source = "discrete (Menger) curvature of the polyline, ±2 mm window (no curve in plan.json)"
     return {"s_clear": s, "surface_clearance": clearance, "s_curv": s_curv, "curvature": kappa,
             "curvature_source": source}
 
 
-def profiles_figure(plan: PlanView, profiles: dict):
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
+def profiles_figure(plan: Plan, profiles: dict):
+    kmax = float(plan.needle["kmax_per_mm"])
     fig = make_subplots(rows=1, cols=2, horizontal_spacing=0.08, subplot_titles=(
         "surface clearance (clearance − needle radius)", "curvature"))
     s, c = profiles["s_clear"], profiles["surface_clearance"]
@@ -402,9 +246,9 @@ def profiles_figure(plan: PlanView, profiles: dict):
     sk, k = profiles["s_curv"], profiles["curvature"]
     fig.add_trace(go.Scatter(x=sk, y=k, mode="lines", line=dict(color="#1f77b4", width=2), name="curvature",
                              hovertemplate="s = %{x:.1f} mm<br>κ %{y:.4g} mm⁻¹<extra></extra>"), row=1, col=2)
-    fig.add_hline(y=plan.kmax_per_mm, line=dict(color="#d62728", dash="dash"), row=1, col=2,
-                  annotation_text=f"k_max = {plan.kmax_per_mm:g} mm⁻¹ (needle)", annotation_position="top left")
-    top = max(1.15 * plan.kmax_per_mm, 1.05 * float(np.max(k)) if len(k) else 0.0)
+    fig.add_hline(y=kmax, line=dict(color="#d62728", dash="dash"), row=1, col=2,
+                  annotation_text=f"k_max = {kmax:g} mm⁻¹ (needle)", annotation_position="top left")
+    top = max(1.15 * kmax, 1.05 * float(np.max(k)) if len(k) else 0.0)
     fig.update_yaxes(title_text="mm", row=1, col=1, zeroline=True)
     fig.update_yaxes(title_text="mm⁻¹", range=[0, top], row=1, col=2)
     fig.update_xaxes(title_text="arc length from the entry point (mm)")
@@ -412,22 +256,20 @@ def profiles_figure(plan: PlanView, profiles: dict):
     return fig
 
 
-def slices_figure(plan: PlanView, scene, background, colours: dict, max_pixels: int = 256):
+def slices_figure(plan: Plan, scene, background, colours: dict, max_pixels: int = 256):
     """Axial, coronal and sagittal planes through the target with the best path's trace."""
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
-
+    target = _query_point(plan, "target")
     names = ("axial", "coronal", "sagittal")
-    titles = tuple(f"{n} {'xyz'[F.PLANES[n][0]]} = {plan.target[F.PLANES[n][0]]:.1f} mm" for n in names)
+    titles = tuple(f"{n} {'xyz'[F.PLANES[n][0]]} = {target[F.PLANES[n][0]]:.1f} mm" for n in names)
     fig = make_subplots(rows=1, cols=3, horizontal_spacing=0.05, subplot_titles=titles)
     bounds = F.world_bounds(scene.obstacles)
     if scene.brain is not None:  # show the brain, not the empty margin of the volume
         pts = scene.brain.world_coordinates(np.asarray(scene.brain.data, dtype=bool))
         bounds = (np.maximum(pts.min(axis=0) - 5.0, bounds[0]), np.minimum(pts.max(axis=0) + 5.0, bounds[1]))
-    best = plan.candidates[plan.best] if plan.best is not None else None
+    best = plan.best
     for col, name in enumerate(names, start=1):
         fixed, ha, va = F.PLANES[name]
-        value = float(plan.target[fixed])
+        value = float(target[fixed])
         lab = F.sample_slice(scene.obstacles, name, value, order=0, max_pixels=max_pixels, bounds=bounds)
         brain = (F.sample_slice(scene.brain, name, value, order=0, max_pixels=max_pixels, bounds=bounds).values != 0
                  if scene.brain is not None else None)
@@ -451,7 +293,7 @@ def slices_figure(plan: PlanView, scene, background, colours: dict, max_pixels: 
                                      marker=dict(size=8, color="#35c759", line=dict(color="#000", width=1)),
                                      name="entry point (projected)", showlegend=col == 1, legendgroup="ep",
                                      hovertemplate="entry (projected)<extra></extra>"), row=1, col=col)
-        fig.add_trace(go.Scatter(x=[plan.target[ha]], y=[plan.target[va]], mode="markers",
+        fig.add_trace(go.Scatter(x=[target[ha]], y=[target[va]], mode="markers",
                                  marker=dict(size=10, color="#ff3b30", symbol="x", line=dict(color="#fff", width=1)),
                                  name="target", showlegend=col == 1, legendgroup="tp",
                                  hovertemplate="target<extra></extra>"), row=1, col=col)
@@ -472,43 +314,47 @@ def slices_figure(plan: PlanView, scene, background, colours: dict, max_pixels: 
 # ------------------------------------------------------------------------ the page
 
 
-def candidate_rows(plan: PlanView) -> list[list[str]]:
+def candidate_rows(plan: Plan) -> list[list[str]]:
     rows = []
     for i, c in enumerate(plan.candidates):
         m = c.metrics
-        total = c.timing_s.get("total") if isinstance(c.timing_s, dict) else None
-        rows.append([f"#{i + 1}" + (" (best)" if i == plan.best else ""), _xyz(c.entry),
+        total = c.timing_s.get("total")
+        rows.append([f"#{i + 1}" + (" (best)" if i == 0 else ""), _xyz(c.entry),
                      f"{m['length_mm']:.1f}", f"{m['normalized_length_pct']:.2f}", f"{m['d_min_mm']:.2f}",
                      f"{m['d_mean_mm']:.2f}", f"{m['k_max_per_mm']:.4g}", f"{m['cost']:.4g}",
-                     f"{total:.2f}" if isinstance(total, (int, float)) else "—"])
+                     f"{total:.2f}" if total is not None else "—"])
     return rows
 
 
 def planning_report_html(plan_dir: str | Path) -> str:
     """The planning report of ``plan_dir`` (a folder with plan.json) as one HTML string."""
     plan_dir = Path(plan_dir)
-    plan = read_plan_view(plan_dir / "plan.json")
-    scene, background = load_plan_scene(plan)
+    plan_path = plan_dir / "plan.json"
+    plan = read_plan_json(plan_path)
+    scene, background = load_plan_scene(plan, plan_path)
     n_entries = len(plan.candidates) + len(plan.failures)
+    query, kmax = plan.query, float(plan.needle["kmax_per_mm"])
+    source, brain = plan.scene["source"], plan.scene["brain"]
+    total = plan.timing_s.get("total")
     summary = [
-        ("entry point EP₀ (RAS mm)", _xyz(plan.entry)),
-        ("entry area radius", f"{plan.entry_radius_mm:g} mm"),
-        ("target TP (RAS mm)", _xyz(plan.target)),
-        ("planner, seed", f"{plan.planner}, {plan.seed}"),
-        ("needle", f"k_max {plan.kmax_per_mm:g} mm⁻¹ (bend radius ≥ {1 / plan.kmax_per_mm:.0f} mm), "
-                   f"diameter {plan.diameter_mm:g} mm"),
-        ("scene", ("built-in MNI152 brain (mni)" if plan.source == "mni" else plan.source)
-         + (f", brain mask {plan.brain}" if plan.brain and plan.source != "mni" else "")
-         + (f", voxels {' × '.join(f'{v:g}' for v in plan.voxel_size_mm)} mm" if plan.voxel_size_mm else "")),
+        ("entry point EP₀ (RAS mm)", _xyz(_query_point(plan, "entry"))),
+        ("entry area radius", f"{query['entry_radius_mm']:g} mm"),
+        ("target TP (RAS mm)", _xyz(_query_point(plan, "target"))),
+        ("planner, seed", f"{query['planner']}, {query['seed']}"),
+        ("needle", f"k_max {kmax:g} mm⁻¹ (bend radius ≥ {1 / kmax:.0f} mm), "
+                   f"diameter {plan.needle['diameter_mm']:g} mm"),
+        ("scene", ("built-in MNI152 brain (mni)" if source == "mni" else source)
+         + (f", brain mask {brain}" if brain and source != "mni" else "")
+         + f", voxels {' × '.join(f'{v:g}' for v in plan.scene['voxel_size_mm'])} mm"),
         ("obstacles", ", ".join(f"{k}: {v}" for k, v in sorted(scene.labels.items(), key=lambda kv: int(kv[0])
                                                                  if kv[0].isdigit() else 0)) or "unnamed labels"),
         ("entry points", f"{n_entries} tried, {len(plan.candidates)} with a feasible path, "
                          f"{len(plan.failures)} without"),
-        ("planning time", f"{plan.total_s:.1f} s" if plan.total_s is not None else "—"),
+        ("planning time", f"{total:.1f} s" if total is not None else "—"),
     ]
     if plan.best is not None:
-        b = plan.candidates[plan.best].metrics
-        summary.append(("best path", f"#{plan.best + 1}: length {b['length_mm']:.1f} mm, d_min {b['d_min_mm']:.2f} mm, "
+        b = plan.best.metrics
+        summary.append(("best path", f"#1: length {b['length_mm']:.1f} mm, d_min {b['d_min_mm']:.2f} mm, "
                                      f"k_max {b['k_max_per_mm']:.4g} mm⁻¹, cost {b['cost']:.4g}"))
     sections = [Section("Query and outcome", (facts(summary),))]
     fig3d, colours = view3d_figure(plan, scene)
@@ -519,7 +365,7 @@ def planning_report_html(plan_dir: str | Path) -> str:
     if plan.candidates:
         sections.append(Section("Candidates (best first)", (
             table(["rank", "entry point (RAS mm)", "length mm", "l̂ %", "d_min mm", "d̄ mm", "k_max mm⁻¹",
-                   "cost F", "time s"], candidate_rows(plan), highlight=plan.best, left_columns=(0, 1)),
+                   "cost F", "time s"], candidate_rows(plan), highlight=0, left_columns=(0, 1)),
             note("d_min and d̄ are surface clearances (clearance − needle radius) over the path's points; "
                  "l̂ = 100·(length − |TP − EP|)/|TP − EP|."))))
     else:
@@ -527,7 +373,7 @@ def planning_report_html(plan_dir: str | Path) -> str:
                                                     '(reasons below).</p>'),)))
     if plan.failures:
         sections.append(Section("Entry points without a feasible path", (
-            table(["entry point (RAS mm)", "reason"], [[_xyz(e), r] for e, r in plan.failures], left_columns=(0,),
+            table(["entry point (RAS mm)", "reason"], [[_xyz(f.entry), f.reason] for f in plan.failures], left_columns=(0,),
                   wrap_columns=(1,)),)))
     if plan.best is not None:
         prof = best_path_profiles(plan, scene)
@@ -535,7 +381,7 @@ def planning_report_html(plan_dir: str | Path) -> str:
             Figure("profiles", profiles_figure(plan, prof), height_px=380, caption=(
                 f"Left: surface clearance sampled every 0.1 mm along the path (minimum "
                 f"{float(np.min(prof['surface_clearance'])):.2f} mm; plan.json d_min "
-                f"{plan.candidates[plan.best].metrics['d_min_mm']:.2f} mm). Right: {prof['curvature_source']}, "
+                f"{plan.best.metrics['d_min_mm']:.2f} mm). Right: {prof['curvature_source']}, "
                 f"maximum {float(np.max(prof['curvature'])):.4g} mm⁻¹.")),)))
     sections.append(Section("Slices through the target", (
         Figure("slices", slices_figure(plan, scene, background, colours), height_px=470, caption=(
@@ -543,4 +389,4 @@ def planning_report_html(plan_dir: str | Path) -> str:
             + ("Obstacles over the MNI152 T1. " if background is not None else "Obstacles over the brain mask. ")
             + f"The best path dotted where projected, solid within ±{TRACE_SLAB_MM:g} mm of the plane.")),)))
     return render_page(f"needlenav planning report — {plan_dir.resolve().name}",
-                       f"{plan.path}  ·  needlenav {__version__}", sections)
+                       f"{plan_path}  ·  needlenav {__version__}", sections)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BadInputError
+from .mni import load_mni_scene
 from .readers import read_label_map, read_labels_json, read_mask
 from .scene import Scene
 
@@ -34,8 +35,6 @@ def load_scene(*, builtin: str | None = None, obstacles=None, brain=None, labels
             raise BadInputError(f"the built-in scene {builtin!r} has its own brain mask and labels")
         if builtin != "mni":
             raise BadInputError(f"unknown built-in scene {builtin!r} (available: {', '.join(BUILTIN_SCENES)})")
-        from .mni import load_mni_scene
-
         return load_mni_scene()
     if obstacles is None:
         raise BadInputError("no scene given: use the built-in scene 'mni' or an obstacle label map")

@@ -201,7 +201,7 @@ def _as_integer_labels(data: np.ndarray, path: Path, what: str) -> np.ndarray:
     return rounded.astype(np.int32)
 
 
-def _volume(data, affine, path: Path, what: str) -> Volume:
+def _volume(data, affine, path: Path) -> Volume:
     volume = Volume(data, affine)
     volume.check_voxel_sizes(f"{path}")
     return volume
@@ -217,7 +217,7 @@ def read_label_map(path) -> tuple[Volume, dict]:
     """
     data, affine, labels, path = _read_any(path, "the obstacle label map")
     data = _as_integer_labels(data, path, "the obstacle label map")
-    volume = _volume(data, affine, path, "obstacles")
+    volume = _volume(data, affine, path)
     if not np.any(volume.data != 0):
         raise BadInputError(f"{path}: the obstacle set is empty (every voxel is 0)")
     return volume, labels
@@ -231,16 +231,10 @@ def read_mask(path, what: str = "the brain mask") -> Volume:
     """
     data, affine, _, path = _read_any(path, what)
     data = _as_integer_labels(data, path, what) != 0
-    volume = _volume(data, affine, path, what)
+    volume = _volume(data, affine, path)
     if not volume.data.any():
         raise BadInputError(f"{path}: {what} is empty (every voxel is 0)")
     return volume
-
-
-def read_image(path, what: str = "the image") -> Volume:
-    """Read any 3D image (e.g. a T1) as a Volume of its stored values."""
-    data, affine, _, path = _read_any(path, what)
-    return _volume(data, affine, path, what)
 
 
 def read_labels_json(path) -> dict[str, str]:

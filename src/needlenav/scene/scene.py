@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from .clearance import ClearanceField
+from .entry import BrainSurface
 from .volume import Volume
 
 
@@ -76,9 +77,29 @@ class Scene:
         """Clearance minus needle radius at world points (mm)."""
         return self.clearance.surface_clearance(points, needle_radius_mm)
 
+    def is_free(self, points: np.ndarray, needle_radius_mm: float, required_mm=0.0) -> np.ndarray:
+        """bool ndarray(...): inside the workspace with surface clearance >= ``required_mm``.
+
+        With ``required_mm`` = 0 this is the hard constraint of CONTRACTS §2 at each point;
+        ``required_mm`` may be an array (a safety margin per point, planning.validity).
+        """
+        return self.inside_workspace(points) & (self.surface_clearance(points, needle_radius_mm) >= required_mm)
+
+    @functools.cached_property
+    def workspace_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-axis bounding box (lo ndarray(3), hi ndarray(3), read-only) of the workspace
+        voxel centres; computed on first use."""
+        ijk = np.argwhere(self.workspace_mask)
+        lo, hi = ijk.min(axis=0), ijk.max(axis=0)
+        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])],
+                           float)
+        world = self.obstacles.voxel_to_world(corners)
+        box = world.min(axis=0), world.max(axis=0)
+        for v in box:
+            v.setflags(write=False)
+        return box
+
     @functools.cached_property
     def surface(self):
         """The workspace surface (entry.BrainSurface: points and KD-tree), built on first use."""
-        from .entry import BrainSurface  # entry imports nothing of this module; keep it lazy anyway
-
         return BrainSurface.from_scene(self)

@@ -10,21 +10,26 @@ backend: each job carries its own seed.
 
 :func:`study_jobs` builds the jobs of a folder of insertions (every sub-folder holding a
 ``params.toml`` and a ``log.csv``, as ``needlenav simulate`` writes them). Each job writes
-its EST.csv atomically and returns a one-line summary (rows, seconds, steps per second,
-share of low-confidence rows, samples rejected); a job whose inputs are bad returns the
+its EST.csv atomically and returns a one-line summary (rows, seconds and steps per second of
+the filter's run as timed here, share of low-confidence rows, samples rejected); a job whose inputs are bad returns the
 error message instead of stopping the study.
 """
 
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ...errors import BadInputError
+from ...estimation.registry import get_model, make_filter
+from ...io.estimate_csv import write_track
+from ...io.insertion_log import read_insertion_log
+from ...io.params import read_params
+from ...jobs.runner import run_jobs
+from .timing import timed
 
 
 @dataclass(frozen=True)
@@ -53,9 +58,6 @@ _FILTER_CACHE: dict = {}
 
 def _filter_for(params_path: str, name: str, seed: int):
     """One filter object per (params file, its mtime, filter, seed) per process."""
-    from ...estimation.registry import make_filter
-    from ...io.params import read_params
-
     key = (params_path, os.path.getmtime(params_path), name, seed)
     if key not in _FILTER_CACHE:
         params = read_params(params_path)
@@ -65,22 +67,15 @@ def _filter_for(params_path: str, name: str, seed: int):
 
 def run_estimate_job(job: EstimateJob) -> JobResult:
     """Filter one log into its EST.csv; never raises for bad input (the result says why)."""
-    from ...estimation.registry import get_model
-    from ...io.estimate_csv import write_track
-    from ...io.insertion_log import read_insertion_log
-
     try:
         params, filt = _filter_for(job.params_path, job.filter, job.seed)
         log = read_insertion_log(job.log_path, get_model(params.model).n_segments)
-        t0 = time.perf_counter()
-        track = filt.run(log)
-        sec = time.perf_counter() - t0
+        track, sec, sps = timed(filt.run, log)
         write_track(job.out_path, track)
     except BadInputError as exc:
         return JobResult(job=job, ok=False, error=str(exc))
     ex = track.extras
-    return JobResult(job=job, ok=True, rows=len(log), seconds=sec,
-                     steps_per_s=float(getattr(filt, "steps_per_s", len(log) / max(sec, 1e-12))),
+    return JobResult(job=job, ok=True, rows=len(log), seconds=sec, steps_per_s=sps,
                      low_confidence_fraction=float(np.mean(ex["low_confidence"])) if "low_confidence" in ex else float("nan"),
                      rejected=int(np.sum(ex["rejected"])) if "rejected" in ex else 0)
 
@@ -102,27 +97,20 @@ def study_jobs(root, filter: str = "ekf", seed: int = 0, out_name: str = "est.cs
 
 def run_study(jobs, backend: str = "serial", workers: int | None = None, progress=None) -> list[JobResult]:
     """Run every job; results in the order of ``jobs`` whatever the backend."""
-    from ...jobs.runner import run_jobs
-
     jobs = list(jobs)
-    order = {id(j): i for i, j in enumerate(jobs)}
     it = run_jobs(run_estimate_job, jobs, backend=backend, workers=workers)
     if progress is not None:
         it = progress(it, total=len(jobs), desc="study")
-    out = [None] * len(jobs)
-    pos = {j: [] for j in jobs}
+    pos: dict = {}  # positions of each job (frozen dataclasses: equal jobs take theirs in turn)
     for i, j in enumerate(jobs):
-        pos[j].append(i)
+        pos.setdefault(j, []).append(i)
+    out = [None] * len(jobs)
     for job, res in it:
-        # process backends return copies: match by value (jobs are frozen dataclasses)
-        i = pos[job].pop(0) if job in pos and pos[job] else order.get(id(job))
-        out[i] = res
+        out[pos[job].pop(0)] = res
     return out
 
 
 def run_many(params, logs, filter: str = "ekf", seed: int = 0) -> list:
     """In-process batch: one filter for ``params`` run over every log; list of PoseTrack."""
-    from ...estimation.registry import make_filter
-
     filt = make_filter(params, filter, seed)
     return [filt.run(log) for log in logs]

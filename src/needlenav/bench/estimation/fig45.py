@@ -8,7 +8,8 @@ Each (case, sigma, repetition) is one simulated insertion (seed
 Per run (CONTRACTS §5 columns, then ours): E_t median / p95 (mm), roll error median / p95
 (deg, torsion wrapped to ±180), orientation (geodesic) median, convergence length (mm of
 insertion after which the roll error stays within 5 deg), steps per second (the filter loop
-on one core, compile excluded; for the geometric method samples per second). All errors
+timed by the bench around the filter's run on one core, compile excluded: log rows per
+second; for the geometric method likewise). All errors
 are over both segments and over the insertion after its first 10 mm (the thesis excludes
 the convergence phase); the geometric method only where it defines a pose
 (``defined_fraction``). Extra EKF columns: ``convergence_wrong_roll_mm`` — the same
@@ -25,27 +26,26 @@ The Fig. 4.5 table pools every sample of every run per sigma (per-run samples ar
 share of failed runs and ``failure_rate_pooled`` the share over all runs; ``by_sigma``
 adds the same per sigma.
 
-Four-segment needle: if ``needlenav.bench.estimation.pbn4`` exists, its
-``run_pbn4_section(out_dir, quick, progress) -> str`` runs after the sPBN study and its
-markdown is appended to report.md (the extension point for the pbn4 table).
-
-Resumable: every finished job is appended to ``DIR/jobs.jsonl`` (flushed, fsynced) and its
-samples saved; a restart skips jobs already there and refuses a DIR whose
-``bench_config.json`` holds other settings. Final files are written atomically.
+Run by :func:`needlenav.bench.estimation.experiment.run_estimation_bench` (with the filter
+comparison and the four-segment table into the same DIR). Resumable
+(:mod:`needlenav.bench.runlog`): every finished job is appended to ``DIR/jobs.jsonl`` and
+its samples saved; a restart skips the jobs already there. Final files are written
+atomically.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ...errors import BadInputError
-from ...io.atomic import atomic_path, write_csv, write_json, write_text
+from ...estimation import metrics
+from ...estimation.needles.spbn.simulate import K1_NOMINAL
+from ...estimation.registry import get_model, make_filter
+from ...io.atomic import atomic_path
+from ..runlog import RunLog
+from .timing import timed
 
 CASES = ("p1", "p2", "p3", "p4")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
@@ -65,7 +65,8 @@ THESIS = {
 }
 
 
-def _config(quick: bool) -> dict:
+def study_config(quick: bool) -> dict:
+    """The settings of the study (stored in DIR/bench_config.json)."""
     cases = ("p1", "p3") if quick else CASES
     sigmas = (0.07, 0.28) if quick else SIGMAS
     reps = 1 if quick else 3
@@ -77,7 +78,8 @@ def _job_key(method, case, sigma, rep) -> str:
     return f"{method}|{case}|{sigma:.2f}|{rep}"
 
 
-def _seed(case: str, sigma: float, rep: int) -> int:
+def insertion_seed(case: str, sigma: float, rep: int) -> int:
+    """The seed of one simulated two-segment insertion (both methods see it)."""
     ss = np.random.SeedSequence([CASES.index(case), SIGMAS.index(sigma) if sigma in SIGMAS else int(sigma * 1000), rep])
     return int(ss.generate_state(1)[0])
 
@@ -89,12 +91,8 @@ def _finite(v):
 
 def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict]:
     """Both methods on one simulated insertion; returns their result rows."""
-    from ...estimation import metrics
-    from ...estimation.needles.spbn.simulate import K1_NOMINAL
-    from ...estimation.registry import get_model, make_filter
-
     model = get_model("spbn")
-    sim = model.simulate(case, sigma, _seed(case, sigma, rep))
+    sim = model.simulate(case, sigma, insertion_seed(case, sigma, rep))
     truth = sim.truth
     depth = sim.log.lengths.min(axis=1)
     late = depth - depth[0] >= SKIP_MM
@@ -113,10 +111,7 @@ def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict
     # EKF (the parameters the simulator writes: the run a user gets from simulate + estimate)
     filt = make_filter(sim.params, "ekf")
     filt.run(sim.log)  # warm-up: numba compile / cache load is not the filter's speed
-    t0 = time.perf_counter()
-    est = filt.run(sim.log)
-    sec = time.perf_counter() - t0
-    sps = filt.steps_per_s
+    est, sec, sps = timed(filt.run, sim.log)
     et, roll, ang, geo, mask = errors(est)
     conv = max(metrics.convergence_length(depth, roll[:, i]) for i in range(2))
     wrong = dataclasses.replace(sim.params, initial_roll_deg=30.0)
@@ -134,14 +129,12 @@ def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict
                      roll_p=np.percentile(roll_p[mask], 95)))
     _save(samples_dir, "ekf", case, sigma, rep, et, roll, ang, mask)
 
-    t0 = time.perf_counter()
-    g = model.run_geometric(sim.log, sim.params)
-    sec = time.perf_counter() - t0
+    g, sec, sps = timed(model.run_geometric, sim.log, sim.params)
     et, roll, ang, geo, mask = errors(g.track, g.defined)
     roll_c = np.where(g.defined, roll, np.nan)
     conv = max(metrics.convergence_length(depth[late], roll_c[late, i]) for i in range(2))
-    rows.append(_row("geometric", case, sigma, rep, et, roll, ang, geo, mask, conv,
-                     len(sim.log) / max(sec, 1e-12), sec, defined=g.defined[late].mean()))
+    rows.append(_row("geometric", case, sigma, rep, et, roll, ang, geo, mask, conv, sps, sec,
+                     defined=g.defined[late].mean()))
     _save(samples_dir, "geometric", case, sigma, rep, et, roll, ang, mask)
     return rows
 
@@ -169,89 +162,25 @@ def _save(samples_dir: Path, method, case, sigma, rep, et, roll, ang, mask):
             np.savez_compressed(fh, e_t=et[mask], roll=roll[mask], yaw=ang["yaw"][mask], pitch=ang["pitch"][mask])
 
 
-def _load_jobs(path: Path) -> dict:
-    done = {}
-    if not path.exists():
-        return done
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a torn last line from a kill
-        done[_job_key(row["method"], row["case"], row["sigma_mm"], row["repetition"])] = row
-    return done
-
-
-def run_estimation_bench(out_dir, quick: bool = False, progress=None) -> None:
-    """Run (or resume) the Fig. 4.5 reproduction into ``out_dir``."""
-    out = Path(out_dir)
-    cfg = _config(quick)
-    cfg_path = out / "bench_config.json"
-    if cfg_path.exists():
-        try:
-            old = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError:
-            old = None
-        if old != cfg:
-            raise BadInputError(f"{out}: holds an estimation bench with other settings "
-                                f"({cfg_path}); use another --out or remove it")
-    out.mkdir(parents=True, exist_ok=True)
+def run_study(out: Path, cfg: dict, progress=None) -> list[dict]:
+    """Run (or resume) the study's jobs into ``out`` (``jobs.jsonl``, ``samples/``); all its rows."""
     samples_dir = out / "samples"
     samples_dir.mkdir(exist_ok=True)
-    if not cfg_path.exists():
-        write_json(cfg_path, cfg)
-    jobs_path = out / "jobs.jsonl"
-    done = _load_jobs(jobs_path)
+    log = RunLog(out / "jobs.jsonl")
+    done = {_job_key(r["method"], r["case"], r["sigma_mm"], r["repetition"]): r for r in log.read()}
     todo = [(c, s, r) for c in cfg["cases"] for s in cfg["sigmas"] for r in range(cfg["repetitions"])
             if not all(_job_key(m, c, s, r) in done for m in METHODS)]
     it = progress(todo, total=len(todo), desc="estimation bench") if progress else todo
     for case, sigma, rep in it:
         rows = _run_case(case, sigma, rep, samples_dir)
-        with open(jobs_path, "a", encoding="utf-8") as fh:
-            for row in rows:
-                fh.write(json.dumps(row) + "\n")
-                done[_job_key(row["method"], case, sigma, rep)] = row
-            fh.flush()
-            os.fsync(fh.fileno())
-    rows = [done[_job_key(m, c, s, r)] for m in METHODS for c in cfg["cases"] for s in cfg["sigmas"]
+        log.append(rows)
+        for row in rows:
+            done[_job_key(row["method"], case, sigma, rep)] = row
+    return [done[_job_key(m, c, s, r)] for m in METHODS for c in cfg["cases"] for s in cfg["sigmas"]
             for r in range(cfg["repetitions"])]
-    comp_md, comp_rows, comp_summary = _filter_comparison(out, quick, progress)
-    write_csv(out / "results.csv", COLUMNS, rows + comp_rows)
-    pooled = _pooled(samples_dir, cfg)
-    summary = _summary(rows, cfg)
-    summary.update(comp_summary)
-    write_json(out / "summary.json", summary)
-    write_json(out / "fig_4_5_table.json", pooled)
-    _figure(out, samples_dir, cfg)
-    report = _report(rows, pooled, summary, cfg)
-    extra = _four_segment_section(out, quick, progress)
-    write_text(out / "report.md", report + ("\n" + extra if extra else "") + comp_md)
 
 
-def _filter_comparison(out: Path, quick: bool, progress):
-    """EKF vs UKF vs PF vs geometric (issue 7, ``needlenav.bench.estimation.filters``):
-    (markdown, UKF/PF rows for results.csv, their summary.json entries); resumable."""
-    from .filters import bench_section
-
-    return bench_section(out, quick, progress)
-
-
-def _four_segment_section(out: Path, quick: bool, progress) -> str:
-    """The four-segment table, if its module exists: ``needlenav.bench.estimation.pbn4``
-    with ``run_pbn4_section(out_dir, quick, progress) -> str`` (markdown appended to
-    report.md; it writes its own files under out_dir, resumably)."""
-    import importlib
-
-    try:
-        mod = importlib.import_module("needlenav.bench.estimation.pbn4")
-    except ModuleNotFoundError as exc:
-        if exc.name != "needlenav.bench.estimation.pbn4":
-            raise
-        return ""
-    return mod.run_pbn4_section(out, quick, progress)
-
-
-def _pooled(samples_dir: Path, cfg) -> dict:
+def pooled_table(samples_dir: Path, cfg) -> dict:
     """{sigma: {method: {e_t_median, e_t_p95, roll_median, roll_p95, yaw_*, pitch_*, n}}}."""
     table = {}
     for s in cfg["sigmas"]:
@@ -289,7 +218,7 @@ def _stats(rows):
     return out
 
 
-def _summary(rows, cfg) -> dict:
+def summarise(rows, cfg) -> dict:
     summary = {}
     for m in METHODS:
         mine = [r for r in rows if r["method"] == m]
@@ -317,7 +246,8 @@ def _summary(rows, cfg) -> dict:
     return summary
 
 
-def _figure(out: Path, samples_dir: Path, cfg) -> None:
+def write_figure(out: Path, samples_dir: Path, cfg) -> None:
+    """fig_4_5.png: the pooled samples per sigma as box plots."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,7 +290,7 @@ def _f(v, nd=3):
     return "–" if v is None else f"{v:.{nd}f}"
 
 
-def _report(rows, pooled, summary, cfg) -> str:
+def render_report(rows, pooled, summary, cfg) -> str:
     L = ["# Estimation bench — two-segment PBN, Fig. 4.5 reproduction", "",
          f"Cases {', '.join(cfg['cases'])} × σ {', '.join(f'{s:.2f}' for s in cfg['sigmas'])} mm × "
          f"{cfg['repetitions']} repetition(s); errors over both segments after the first "

@@ -10,28 +10,40 @@ conditions:
 * ``dropouts`` — 5 % of the samples missing in stretches of 10 (1 mm), one sensor at a time;
 * ``5dof`` / ``5dof_wrong_roll`` — the log with 5-DoF sensor axes (0.5 deg noise,
   :func:`five_dof.add_directions`), clean and from the wrong roll (Kalman and particle
-  filters only; the geometric method does not use directions).
+  filters only; the geometric method does not use directions). The ``ekf`` rows of these
+  conditions are the filter ``ekf-gated``, the EKF that uses the sensor axes.
 
 The Kalman filters are gated in every condition, clean included, so that "clean" and
 "outliers" compare the same filter: the model's EKF with ``[filter] gate`` =
 chi2.ppf(0.999, 6) = 22.46 on the whole row (its own loop); UKF and PF per sensor at
-chi2.ppf(0.999, dof) (:mod:`pose_filters`). Metrics per run as in the Fig. 4.5 bench: E_t
-and |roll error| over both segments after the first 10 mm, convergence length (depth after
-which the roll error stays within 5 deg), filter-loop steps per second on one core, and the
-share of rows flagged low-confidence and of samples rejected.
+chi2.ppf(0.999, dof) (:mod:`needlenav.estimation.filters.sequential`). Metrics per run as in
+the Fig. 4.5 bench: E_t and |roll error| over both segments after the first 10 mm,
+convergence length (depth after which the roll error stays within 5 deg), steps per second
+on one core (log rows over the filter's run, timed by the bench; the EKF after a warm-up
+run), and the share of rows flagged low-confidence and of samples rejected.
 
-Everything is seeded from the insertion's identity: same numbers on any backend.
+Everything is seeded from the insertion's identity: same numbers on any backend. Resumable
+(:mod:`needlenav.bench.runlog`): ``DIR/comparison_jobs.jsonl``; the folder's settings are
+the estimation bench's (:mod:`.experiment`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
+from pathlib import Path
 
 import numpy as np
 
-from ...io.atomic import write_csv
+from ...estimation import metrics
+from ...estimation.needles import five_dof
+from ...estimation.registry import get_model, make_filter
+from ...io.atomic import write_csv, write_json
+from ...jobs.runner import run_jobs
+from ..runlog import RunLog
+from . import fig45
+from .faults import inject_dropouts, inject_outliers
+from .timing import timed
 
 METHODS = ("ekf", "ukf", "pf", "geometric")
 CONDITIONS = ("clean", "wrong_roll", "outliers", "dropouts", "5dof", "5dof_wrong_roll")
@@ -62,12 +74,8 @@ def comparison_config(quick: bool) -> dict:
 
 def insertion_seed(model: str, case: str, sigma: float, rep: int) -> int:
     """The seed of one insertion; for the two-segment needle the Fig. 4.5 bench's own."""
-    if model == "spbn":
-        try:
-            from .fig45 import _seed
-            return int(_seed(case, sigma, rep))
-        except (ImportError, ValueError):
-            pass
+    if model == "spbn" and case in fig45.CASES:
+        return int(fig45.insertion_seed(case, sigma, rep))
     ss = np.random.SeedSequence([sum(map(ord, model)), sum(map(ord, case)), int(round(sigma * 1000)), rep])
     return int(ss.generate_state(1)[0])
 
@@ -84,8 +92,6 @@ def jobs(quick: bool) -> list[tuple]:
 
 
 def _metrics(track, truth, depth, defined=None):
-    from ...estimation import metrics
-
     late = depth - depth[0] >= SKIP_MM
     N = truth.position.shape[1]
     mask = np.repeat(late[:, None], N, axis=1)
@@ -112,10 +118,6 @@ def _metrics(track, truth, depth, defined=None):
 def run_job(job: tuple) -> list[dict]:
     """All methods × conditions on one insertion ``(model, case, sigma, rep[, quick])``;
     result rows. Top level and picklable, for :func:`needlenav.jobs.runner.run_jobs`."""
-    from ...estimation.filters import monitoring as faults
-    from ...estimation.needles import five_dof
-    from ...estimation.registry import get_model, make_filter
-
     model_name, case, sigma, rep = job[:4]
     quick = bool(job[4]) if len(job) > 4 else False
     pf_conds = PF_CONDITIONS_QUICK if quick else PF_CONDITIONS.get(model_name, ())
@@ -126,8 +128,8 @@ def run_job(job: tuple) -> list[dict]:
     ss = np.random.SeedSequence([seed, 77])
     s_out, s_drop, s_dir, s_pf = ss.spawn(4)
     logs = {"clean": sim.log}
-    logs["outliers"], _ = faults.inject_outliers(sim.log, OUTLIER_FRACTION, OUTLIER_MM, s_out)
-    logs["dropouts"], _ = faults.inject_dropouts(sim.log, DROPOUT_FRACTION, DROPOUT_SPAN, "one", s_drop)
+    logs["outliers"], _ = inject_outliers(sim.log, OUTLIER_FRACTION, OUTLIER_MM, s_out)
+    logs["dropouts"], _ = inject_dropouts(sim.log, DROPOUT_FRACTION, DROPOUT_SPAN, "one", s_drop)
     logs["5dof"] = five_dof.add_directions(sim.log, sim.truth, five_dof.DEFAULT_DIRECTION_STD_DEG, s_dir)
     logs["wrong_roll"], logs["5dof_wrong_roll"] = logs["clean"], logs["5dof"]
     pf_seed = int(s_pf.generate_state(1)[0])
@@ -145,21 +147,16 @@ def run_job(job: tuple) -> list[dict]:
             if cond.endswith("wrong_roll"):
                 params = dataclasses.replace(params, initial_roll_deg=WRONG_ROLL_DEG)
             defined = None
-            t0 = time.perf_counter()
             if method == "geometric":
-                g = model.run_geometric(log, params)
-                sec = time.perf_counter() - t0
-                track, defined, sps = g.track, g.defined, len(log) / max(sec, 1e-12)
+                g, sec, sps = timed(model.run_geometric, log, params)
+                track, defined = g.track, g.defined
             else:
-                filt = make_filter(params, method, pf_seed)
+                # the 5-DoF conditions' EKF is the gated one, which uses the axes
+                five = method == "ekf" and cond.startswith("5dof")
+                filt = make_filter(params, "ekf-gated" if five else method, pf_seed)
                 if method == "ekf":
                     filt.run(log)  # numba warm-up (cache load) is not the filter's speed
-                    t0 = time.perf_counter()
-                track = filt.run(log)
-                sec = time.perf_counter() - t0
-                sps = float(getattr(filt, "steps_per_s", float("nan")))
-                if not math.isfinite(sps):
-                    sps = len(log) / max(sec, 1e-12)
+                track, sec, sps = timed(filt.run, log)
             row = {"model": model_name, "method": method, "condition": cond, "case": case, "sigma_mm": sigma,
                    "repetition": rep}
             row.update(_metrics(track, sim.truth, depth, defined))
@@ -179,8 +176,6 @@ def run_comparison(quick: bool = False, backend: str = "serial", workers: int | 
                    progress=None, done: list[dict] | None = None, on_rows=None) -> list[dict]:
     """Rows of every job (skipping those already in ``done``); ``on_rows(rows)`` after each job
     (for resumable logs)."""
-    from ...jobs.runner import run_jobs
-
     have = {(r["model"], r["case"], float(r["sigma_mm"]), int(r["repetition"])) for r in (done or [])}
     todo = [j + (quick,) for j in jobs(quick) if j not in have]
     rows = list(done or [])
@@ -362,35 +357,17 @@ def bench_section(out_dir, quick: bool = False, progress=None, backend: str | No
     """Run (or resume) the comparison into ``out_dir`` (``comparison_jobs.jsonl``,
     ``comparison.csv``, ``comparison.json``); returns ``(markdown, results_rows, summary)``
     — the section for report.md, the UKF/PF rows for results.csv and their summary.json
-    entries. The hook :func:`needlenav.bench.estimation.fig45.run_estimation_bench` calls.
+    entries; called by :func:`needlenav.bench.estimation.experiment.run_estimation_bench`.
     ``backend`` defaults to ``process`` for the full study, ``serial`` for ``quick``."""
     if backend is None:
         backend = "serial" if quick else "process"
-    import json
-    import os
-    from pathlib import Path
-
-    from ...io.atomic import write_json
-
     out = Path(out_dir)
-    log_path = out / "comparison_jobs.jsonl"
-    done = []
-    if log_path.exists():
-        for line in log_path.read_text().splitlines():
-            try:
-                done.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # torn last line
-        want = set(jobs(quick))
-        done = [r for r in done if (r["model"], r["case"], float(r["sigma_mm"]), int(r["repetition"])) in want]
+    log = RunLog(out / "comparison_jobs.jsonl")
+    want = set(jobs(quick))  # the log may hold another run's rows (quick vs full): use this run's
+    done = [r for r in log.read() if (r["model"], r["case"], float(r["sigma_mm"]), int(r["repetition"])) in want]
 
     def append(rs):
-        with open(log_path, "a", encoding="utf-8") as fh:
-            for r in rs:
-                fh.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
-                                     for k, v in r.items()}) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        log.append({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rs)
 
     rows = run_comparison(quick, backend, workers, progress, done, append)
     rows = [{k: (float("nan") if v is None else v) for k, v in r.items()} for r in rows]

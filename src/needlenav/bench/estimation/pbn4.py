@@ -1,8 +1,9 @@
 """Four-segment table of `needlenav bench estimation` (thesis §4.3.2, §4.4.2, §4.5.2).
 
-Called by :mod:`needlenav.bench.estimation.fig45` (its ``_four_segment_section`` hook) after the
-sPBN study; writes ``DIR/pbn4/results.csv``, ``DIR/pbn4/summary.json`` and returns the
-markdown appended to ``DIR/report.md``. Resumable like the sPBN study (``DIR/pbn4/jobs.jsonl``).
+Called by :func:`needlenav.bench.estimation.experiment.run_estimation_bench` after the sPBN
+study; writes ``DIR/pbn4/results.csv``, ``DIR/pbn4/summary.json`` and returns the markdown
+appended to ``DIR/report.md``. Resumable like the sPBN study (:mod:`needlenav.bench.runlog`:
+``DIR/pbn4/jobs.jsonl``, settings in ``DIR/pbn4/bench_config.json``).
 
 Jobs: case (the pbn4 profiles) × sigma (0.07, 0.14, 0.21, 0.28 mm) × repetition (3);
 ``--quick``: planar-c, helix × 0.07, 0.14 × 1. Each insertion is filtered by
@@ -16,8 +17,8 @@ Jobs: case (the pbn4 profiles) × sigma (0.07, 0.14, 0.21, 0.28 mm) × repetitio
 
 Columns (CONTRACTS §5, then ours): E_t median / p95 (mm, all four tips, after the first
 10 mm), roll error median / p95 (deg), orientation (geodesic) median, convergence length
-(mm, filter started at the true roll), steps per second (the filter loop on one core,
-compile excluded), ``convergence_wrong_roll_mm`` (started 30 deg off; for ``ekf`` with the
+(mm, filter started at the true roll), steps per second (log rows over the filter's run on
+one core, timed by the bench after a warm-up run), ``convergence_wrong_roll_mm`` (started 30 deg off; for ``ekf`` with the
 first-sample roll initialisation off in that run, which would otherwise just replace the
 wrong start), ``rmse_x/y/z_mm``
 (estimated sensor positions against the EM readings, as the thesis's in-gel RMSE),
@@ -27,14 +28,17 @@ wrong start), ``rmse_x/y/z_mm``
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import time
 from pathlib import Path
 
 import numpy as np
 
+from ...estimation import metrics
+from ...estimation.needles.pbn4 import model as pm
+from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf
+from ...estimation.registry import get_model
 from ...io.atomic import write_csv, write_json
+from ..runlog import RunLog, claim_settings
+from .timing import timed
 
 CASES = ("planar-c", "planar-s", "helix", "helix-tight", "paired")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
@@ -65,11 +69,6 @@ def _f(v):
 
 
 def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
-    from ...estimation import metrics
-    from ...estimation.needles.pbn4 import model as pm
-    from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf
-    from ...estimation.registry import get_model
-
     model = get_model("pbn4")
     sim = model.simulate(case, sigma, _seed(case, sigma, rep))
     truth, log = sim.truth, sim.log
@@ -107,25 +106,22 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
     for name, (make, params, make_wrong) in variants.items():
         filt = make(params)
         filt.run_states(log)                       # warm-up (compile / cache load)
-        t0 = time.perf_counter()
-        states, _, _ = filt.run_states(log)
-        track = filt.run(log)
-        sec = time.perf_counter() - t0
+        (states, _, _), sec_states, _ = timed(filt.run_states, log)
+        track, sec_run, sps = timed(filt.run, log)
+        sec = sec_states + sec_run
         roll, sc = scores(track, late)
         wrong = (make_wrong or make)(dataclasses.replace(params, initial_roll_deg=30.0)).run(log)
         roll_w, _ = scores(wrong, late)
         rx, ry, rz = rmse(filt, states)
         rows.append({"method": name, "case": case, "sigma_mm": sigma, "repetition": rep, **sc,
-                     "convergence_mm": conv(roll), "steps_per_s": _f(filt.steps_per_s),
+                     "convergence_mm": conv(roll), "steps_per_s": _f(sps),
                      "convergence_wrong_roll_mm": conv(roll_w), "rmse_x_mm": rx, "rmse_y_mm": ry,
                      "rmse_z_mm": rz, "defined_fraction": 1.0, "seconds_run": sec})
-    t0 = time.perf_counter()
-    g = model.run_geometric(log, sim.params)
-    sec = time.perf_counter() - t0
+    g, sec, sps = timed(model.run_geometric, log, sim.params)
     mask = late & g.defined
     roll, sc = scores(g.track, mask)
     rows.append({"method": "geometric", "case": case, "sigma_mm": sigma, "repetition": rep, **sc,
-                 "convergence_mm": None, "steps_per_s": _f(len(log) / max(sec, 1e-12)),
+                 "convergence_mm": None, "steps_per_s": _f(sps),
                  "convergence_wrong_roll_mm": None, "rmse_x_mm": None, "rmse_y_mm": None, "rmse_z_mm": None,
                  "defined_fraction": _f(g.defined[:, 0].mean()), "seconds_run": sec})
     return rows
@@ -138,34 +134,18 @@ def _key(row) -> str:
 def run_pbn4_section(out_dir, quick: bool = False, progress=None) -> str:
     """Run (or resume) the four-segment study under ``out_dir/pbn4``; returns its markdown."""
     out = Path(out_dir) / "pbn4"
-    out.mkdir(parents=True, exist_ok=True)
     cfg = _config(quick)
-    cfg_path = out / "bench_config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg:
-        from ...errors import BadInputError
-        raise BadInputError(f"{out}: holds a four-segment bench with other settings ({cfg_path})")
-    if not cfg_path.exists():
-        write_json(cfg_path, cfg)
-    jobs = out / "jobs.jsonl"
-    done = {}
-    if jobs.exists():
-        for line in jobs.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            done[_key(row)] = row
+    claim_settings(out, cfg, "a four-segment bench")
+    log = RunLog(out / "jobs.jsonl")
+    done = {_key(row): row for row in log.read()}
     todo = [(c, s, r) for c in cfg["cases"] for s in cfg["sigmas"] for r in range(cfg["repetitions"])
             if not all(f"{m}|{c}|{s:.2f}|{r}" in done for m in METHODS)]
     it = progress(todo, total=len(todo), desc="pbn4 bench") if progress else todo
     for c, s, r in it:
         rows = _run_case(c, s, r)
-        with open(jobs, "a", encoding="utf-8") as fh:
-            for row in rows:
-                fh.write(json.dumps(row) + "\n")
-                done[_key(row)] = row
-            fh.flush()
-            os.fsync(fh.fileno())
+        log.append(rows)
+        for row in rows:
+            done[_key(row)] = row
     rows = [done[f"{m}|{c}|{s:.2f}|{r}"] for m in METHODS for c in cfg["cases"] for s in cfg["sigmas"]
             for r in range(cfg["repetitions"])]
     write_csv(out / "results.csv", COLUMNS, rows)

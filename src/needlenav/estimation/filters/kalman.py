@@ -6,7 +6,7 @@ covariance ``P`` ndarray(n,n), state-transition Jacobian ``F`` ndarray(n,n), pro
 ``y = z - h(x)`` and innovation covariance ``S = H P H^T + R``.
 
 Layer 1 — compiled building blocks (numba ``@njit``, cacheable), used by the fast filter
-loops of each needle model (``spbn_ekf``, and the four-segment filter):
+loops of each needle model (``needles/spbn/ekf.py``, ``needles/pbn4/ekf.py``):
 
 * :func:`predict_step` — ``x <- f(x, u)`` (already evaluated by the model), ``P <- F P F^T + Q``.
 * :func:`update_step` — Joseph-form update on the rows of the measurement that are present
@@ -132,14 +132,16 @@ def update_step(x, P, z, hx, H, R, valid, angle_rows, gate):
     return d2
 
 
-def _as_vector(a, n: int, name: str) -> np.ndarray:
+def as_vector(a, n: int, name: str) -> np.ndarray:
+    """``a`` as ndarray(n) of floats, or NeedlenavError naming ``name`` (the classes' shape checks)."""
     a = np.asarray(a, dtype=float)
     if a.shape != (n,):
         raise NeedlenavError(f"{name} must have shape ({n},), got {a.shape}")
     return a
 
 
-def _as_matrix(a, shape: tuple[int, int], name: str) -> np.ndarray:
+def as_matrix(a, shape: tuple[int, int], name: str) -> np.ndarray:
+    """``a`` as ndarray(shape); a scalar or a diagonal vector of a square matrix is expanded."""
     a = np.asarray(a, dtype=float)
     if a.ndim == 0:
         if shape[0] != shape[1]:
@@ -169,10 +171,10 @@ class ExtendedKalmanFilter:
 
     def __init__(self, dim_x: int, dim_z: int, x0, P0, Q, R, gate: float = 0.0):
         self.dim_x, self.dim_z = int(dim_x), int(dim_z)
-        self.x = _as_vector(x0, dim_x, "x0").copy()
-        self.P = _as_matrix(P0, (dim_x, dim_x), "P0").copy()
-        self.Q = _as_matrix(Q, (dim_x, dim_x), "Q").copy()
-        self.R = _as_matrix(R, (dim_z, dim_z), "R").copy()
+        self.x = as_vector(x0, dim_x, "x0").copy()
+        self.P = as_matrix(P0, (dim_x, dim_x), "P0").copy()
+        self.Q = as_matrix(Q, (dim_x, dim_x), "Q").copy()
+        self.R = as_matrix(R, (dim_z, dim_z), "R").copy()
         self.gate = float(gate)
         self.x_prior, self.P_prior = self.x.copy(), self.P.copy()
         self.x_post, self.P_post = self.x.copy(), self.P.copy()
@@ -183,8 +185,8 @@ class ExtendedKalmanFilter:
 
     def predict(self, u, fx: Callable, F_jacobian: Callable) -> None:
         """``x <- fx(x, u)``, ``P <- F P F^T + Q`` with ``F = F_jacobian(x, u)`` at the prior x."""
-        F = _as_matrix(F_jacobian(self.x, u), (self.dim_x, self.dim_x), "F")
-        x_new = _as_vector(fx(self.x, u), self.dim_x, "fx(x, u)")
+        F = as_matrix(F_jacobian(self.x, u), (self.dim_x, self.dim_x), "F")
+        x_new = as_vector(fx(self.x, u), self.dim_x, "fx(x, u)")
         self.x = x_new.copy()
         P = F @ self.P @ F.T + self.Q
         self.P = 0.5 * (P + P.T)
@@ -198,10 +200,10 @@ class ExtendedKalmanFilter:
         treated as missing too). ``residual(z, hz)`` defaults to ``z - hz`` — pass one
         that wraps angles for angular measurements.
         """
-        z = _as_vector(z, self.dim_z, "z")
+        z = as_vector(z, self.dim_z, "z")
         ok = ~np.isnan(z) if valid is None else (np.asarray(valid, dtype=bool) & ~np.isnan(z))
-        hz = _as_vector(hx(self.x), self.dim_z, "hx(x)")
-        H = _as_matrix(H_jacobian(self.x), (self.dim_z, self.dim_x), "H")
+        hz = as_vector(hx(self.x), self.dim_z, "hx(x)")
+        H = as_matrix(H_jacobian(self.x), (self.dim_z, self.dim_x), "H")
         if not ok.any():
             self.x_post, self.P_post = self.x.copy(), self.P.copy()
             self.d2 = 0.0

@@ -1,18 +1,9 @@
-"""EM tracking faults: injection for studies, and detection (gating, frozen sensors, confidence).
+"""EM tracking faults seen by the filters: gating, frozen sensors, confidence.
 
 Real EM tracking near metal throws outliers, drops samples (one coil or the whole
 tracker) and occasionally freezes (a coil that repeats its last reading). This module
-makes such logs for studies and gives the filters what they need to survive them and to
-say when they could not.
-
-Injection (pure functions, seeded, return a new :class:`InsertionLog` and the mask of
-affected samples ndarray(T, N) bool):
-
-* :func:`inject_outliers` — a share of sensor samples displaced by ``magnitude_mm`` in a
-  uniformly random direction (e.g. 2 % at 5 mm).
-* :func:`inject_dropouts` — stretches of ``span`` consecutive missing samples, of one
-  random sensor or of all sensors at once, until ``fraction`` of the samples are gone.
-* :func:`inject_freeze` — a sensor that repeats its last reading for a stretch.
+gives the filters what they need to survive them and to say when they could not. (Logs
+with such faults are made for studies by :mod:`needlenav.bench.estimation.faults`.)
 
 Detection:
 
@@ -24,7 +15,7 @@ Detection:
 * Re-acquisition: a sensor rejected ``reacquire_after`` times in a row means the filter,
   not the sensor, is probably wrong (or the tracker frame moved); the position states'
   variance is increased by the mean square of the sample's position residual and the
-  sample is accepted (the filters in :mod:`pose_filters` do this; heading, k1 and torsion
+  sample is accepted (the filters in :mod:`.sequential` do this; heading, k1 and torsion
   keep their covariance so one jump cannot corrupt them), and the rows are flagged — the
   filter cannot diverge silently behind its own gate.
 * Frozen sensor (:func:`detect_frozen`): a reading identical to the previous one (to
@@ -45,13 +36,11 @@ The extra EST.csv columns (CONTRACTS §4 allows them after the fixed ones):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2
 
-from ...errors import BadInputError
 from ..data import InsertionLog
 
 DEFAULT_P_FALSE = 1e-3
@@ -75,83 +64,6 @@ def gate_threshold(dof: int, p_false: float = DEFAULT_P_FALSE) -> float:
     return float(chi2.ppf(1.0 - p_false, dof))
 
 
-def _check_fraction(x: float, name: str) -> float:
-    if not (0.0 <= x < 1.0 and math.isfinite(x)):
-        raise BadInputError(f"{name}: must lie in [0, 1), got {x!r}")
-    return float(x)
-
-
-def inject_outliers(log: InsertionLog, fraction: float = 0.02, magnitude_mm: float = 5.0, rng=None):
-    """(log', mask): ``fraction`` of the present sensor samples moved by ``magnitude_mm`` in a
-    random direction (uniform on the sphere)."""
-    fraction = _check_fraction(fraction, "outlier fraction")
-    rng = np.random.default_rng(rng)
-    T, N = log.valid.shape
-    mask = (rng.random((T, N)) < fraction) & log.valid
-    d = rng.normal(size=(T, N, 3))
-    d /= np.linalg.norm(d, axis=2, keepdims=True)
-    sensors = log.sensors.copy()
-    sensors[mask] += magnitude_mm * d[mask]
-    return replace(log, sensors=sensors), mask
-
-
-def inject_dropouts(log: InsertionLog, fraction: float = 0.05, span: int = 10, which: str = "one", rng=None):
-    """(log', mask): stretches of ``span`` samples missing — of one random sensor per stretch
-    (``which="one"``) or of every sensor (``"all"``) — until ``fraction`` of the samples are
-    missing. The first row keeps its samples (a log needs each sensor somewhere)."""
-    fraction = _check_fraction(fraction, "dropout fraction")
-    if which not in ("one", "all"):
-        raise BadInputError(f"dropout which: 'one' or 'all', got {which!r}")
-    if span < 1:
-        raise BadInputError(f"dropout span: must be >= 1, got {span}")
-    rng = np.random.default_rng(rng)
-    T, N = log.valid.shape
-    mask = np.zeros((T, N), dtype=bool)
-    target = fraction * T * N
-    for _ in range(100 * T):
-        if mask.sum() >= target:
-            break
-        start = int(rng.integers(1, max(T - span, 2)))
-        cols = slice(None) if which == "all" else int(rng.integers(N))
-        mask[start:start + span, cols] = True
-    mask &= log.valid
-    return _without(log, mask), mask
-
-
-def _without(log: InsertionLog, mask: np.ndarray) -> InsertionLog:
-    """``log`` with the samples in ``mask`` ndarray(T, N) (a subset of ``log.valid``) missing."""
-    sensors = log.sensors.copy()
-    sensors[mask] = np.nan
-    directions = None
-    if log.directions is not None:
-        directions = log.directions.copy()
-        directions[mask] = np.nan
-    return replace(log, sensors=sensors, valid=log.valid & ~mask, directions=directions)
-
-
-def inject_freeze(log: InsertionLog, sensor: int, start: int, length: int):
-    """(log', mask): sensor ``sensor`` (0-based) repeats its reading of row ``start - 1`` for
-    rows ``start .. start + length - 1``."""
-    T, N = log.valid.shape
-    if not (0 <= sensor < N) or not (1 <= start < T) or length < 1:
-        raise BadInputError(f"freeze: sensor {sensor}, start {start}, length {length} out of range")
-    sensors = log.sensors.copy()
-    valid = log.valid.copy()
-    mask = np.zeros((T, N), dtype=bool)
-    stop = min(T, start + length)
-    ref = start - 1
-    while ref > 0 and not valid[ref, sensor]:
-        ref -= 1
-    sensors[start:stop, sensor] = log.sensors[ref, sensor]
-    valid[start:stop, sensor] = bool(log.valid[ref, sensor])
-    mask[start:stop, sensor] = True
-    directions = None
-    if log.directions is not None:
-        directions = log.directions.copy()
-        directions[start:stop, sensor] = log.directions[ref, sensor]
-    return replace(log, sensors=sensors, valid=valid, directions=directions), mask
-
-
 def detect_frozen(log: InsertionLog, tol_mm: float = 1e-9, min_advance_mm: float = 1e-6) -> np.ndarray:
     """ndarray(T, N) bool: samples equal to the sensor's previous present reading (to
     ``tol_mm`` per axis) while that segment's encoder advanced by more than ``min_advance_mm``
@@ -170,6 +82,17 @@ def detect_frozen(log: InsertionLog, tol_mm: float = 1e-9, min_advance_mm: float
     return frozen
 
 
+def without_samples(log: InsertionLog, mask: np.ndarray) -> InsertionLog:
+    """``log`` with the samples in ``mask`` ndarray(T, N) (a subset of ``log.valid``) missing."""
+    sensors = log.sensors.copy()
+    sensors[mask] = np.nan
+    directions = None
+    if log.directions is not None:
+        directions = log.directions.copy()
+        directions[mask] = np.nan
+    return replace(log, sensors=sensors, valid=log.valid & ~mask, directions=directions)
+
+
 def drop_samples(log: InsertionLog, mask: np.ndarray) -> InsertionLog:
     """``log`` with the samples in ``mask`` ndarray(T, N) made missing (a sensor keeps at least
     its first present sample so the log stays valid)."""
@@ -177,7 +100,7 @@ def drop_samples(log: InsertionLog, mask: np.ndarray) -> InsertionLog:
     for i in range(log.n_segments):
         if mask[:, i].sum() == log.valid[:, i].sum():
             mask[np.flatnonzero(log.valid[:, i])[0], i] = False
-    return _without(log, mask)
+    return without_samples(log, mask)
 
 
 def confidence_columns(depth_mm: np.ndarray, d2: np.ndarray, dof: np.ndarray, accepted: np.ndarray,
@@ -246,8 +169,8 @@ class MonitoredFilter:
     ``mahalanobis_d2``) with frozen-sensor removal and the confidence columns; its gate is
     ``params.gate`` on the whole row (0 = off), so ``rejected`` counts the row's samples.
 
-    Used for filters that do their own loop (the models' EKFs); the filters of
-    :mod:`pose_filters` gate per sensor and produce the columns themselves.
+    Used for filters that do their own loop (the models' EKFs, ``--filter ekf``); the filters
+    of :mod:`.sequential` gate per sensor and produce the columns themselves.
     """
 
     def __init__(self, inner, gate: float = 0.0, monitor: MonitorParams = MonitorParams()):
@@ -255,21 +178,10 @@ class MonitoredFilter:
         self.gate = float(gate)
         self.monitor = monitor
 
-    def __getattr__(self, name):
-        if name == "inner":  # not set yet (e.g. while unpickling): no recursion
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
     def run(self, log: InsertionLog):
         frozen = detect_frozen(log)
         clean = drop_samples(log, frozen) if frozen.any() else log
-        import time
-
-        t0 = time.perf_counter()
         track = self.inner.run(clean)
-        wall = time.perf_counter() - t0
-        # the inner filter's own loop rate when it measures one, else the whole run's
-        self.steps_per_s = float(getattr(self.inner, "steps_per_s", len(log) / max(wall, 1e-12)))
         ex = dict(track.extras)
         d2row = ex.get("nis", ex.get("mahalanobis_d2"))
         if d2row is None:

@@ -51,7 +51,7 @@ import numpy as np
 from numba import njit
 
 from ...errors import NeedlenavError
-from .kalman import present_rows, wrap_angle
+from .kalman import as_matrix, as_vector, present_rows, wrap_angle
 
 PD_FLOOR = 1e-12
 
@@ -292,13 +292,11 @@ class UnscentedKalmanFilter:
                  beta: float = 2.0, kappa: float = 0.0, gate: float = 0.0,
                  residual_x: Callable | None = None, mean_x: Callable | None = None,
                  residual_z: Callable | None = None, mean_z: Callable | None = None):
-        from .kalman import _as_matrix, _as_vector
-
         self.dim_x, self.dim_z = int(dim_x), int(dim_z)
-        self.x = _as_vector(x0, dim_x, "x0").copy()
-        self.P = _as_matrix(P0, (dim_x, dim_x), "P0").copy()
-        self.Q = _as_matrix(Q, (dim_x, dim_x), "Q").copy()
-        self.R = _as_matrix(R, (dim_z, dim_z), "R").copy()
+        self.x = as_vector(x0, dim_x, "x0").copy()
+        self.P = as_matrix(P0, (dim_x, dim_x), "P0").copy()
+        self.Q = as_matrix(Q, (dim_x, dim_x), "Q").copy()
+        self.R = as_matrix(R, (dim_z, dim_z), "R").copy()
         self.w = sigma_weights(self.dim_x, alpha, beta, kappa)
         self.gate = float(gate)
         self.residual_x = residual_x or (lambda a, b: np.asarray(a) - np.asarray(b))
@@ -347,9 +345,7 @@ class UnscentedKalmanFilter:
         The sigma points are redrawn from the current (x, P) so that an update right after
         another update (or without a predict) is still correct.
         """
-        from .kalman import _as_vector
-
-        z = _as_vector(z, self.dim_z, "z")
+        z = as_vector(z, self.dim_z, "z")
         ok = ~np.isnan(z) if valid is None else (np.asarray(valid, dtype=bool) & ~np.isnan(z))
         self.d2 = 0.0
         if not ok.any():

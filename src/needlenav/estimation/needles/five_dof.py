@@ -18,7 +18,7 @@ segment has turned away from +x: nothing on a straight needle, a lot after steer
 Positions carry it through the sensor's distance from the axis (lumen offset plus the
 needle's lateral excursion) — the two are complementary.
 
-Two-segment model (:mod:`spbn_model`): R'_i = R_x(phi_i) R_z(psi_i), psi_i = psi (rear)
+Two-segment model (:mod:`.spbn.model`): R'_i = R_x(phi_i) R_z(psi_i), psi_i = psi (rear)
 or psi + xi (leading, xi = k1 delta_t |delta_t|, delta_t = delta - eps psi, 4.6)::
 
     u = (cos psi_i, cos phi sin psi_i, sin phi sin psi_i)
@@ -27,7 +27,7 @@ or psi + xi (leading, xi = k1 delta_t |delta_t|, delta_t = delta - eps psi, 4.6)
     leading: dpsi_i/dpsi = 1 - 2 eps k1 |delta_t|, dpsi_i/ddelta = 2 k1 |delta_t|,
              dpsi_i/dk1 = delta_t |delta_t|                       (analytic)
 
-Four-segment model (:mod:`pbn4_model`): u_i = the first column of the tip rotation of
+Four-segment model (:mod:`.pbn4.model`): u_i = the first column of the tip rotation of
 ``segment_point``; its Jacobian by central differences (step 1e-6 in every state, 30
 evaluations of a closed form — the arc rotation's own derivative is not exposed by the
 model module, and this is accurate to ~1e-10, far below the sensor noise).
@@ -37,15 +37,22 @@ components of u noisy by ~sigma_u (and the component along u by O(sigma_u^2)); w
 R_u = sigma_u^2 I_3 — slightly pessimistic along u where the residual is ~0 anyway, and
 never singular. :data:`DEFAULT_DIRECTION_STD_DEG` = 0.5 deg, a little above the 0.3 deg
 RMS an NDI Aurora 5-DoF sensor is specified for (the thesis gives no value).
+
+The models' adapters append these rows after the positions with
+:func:`append_direction_rows`.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from numba import njit
 
+from ...geometry.frames import rotate_vectors
+from ...geometry.rotations import quaternion_to_matrix
+from ..data import InsertionLog, PoseTrack
 from .pbn4 import model as pm
 from .spbn import model as sm
 
@@ -124,20 +131,14 @@ def pbn4_directions_and_jacobian(x, k, eps):
 
 def directions_from_track(quaternion_wxyz: np.ndarray) -> np.ndarray:
     """Tip-frame x axes ndarray(T, N, 3) of orientations ndarray(T, N, 4) (w, x, y, z)."""
-    from scipy.spatial.transform import Rotation
-
-    q = np.asarray(quaternion_wxyz, dtype=float)
-    R = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix()
-    return R[:, :, 0].reshape(q.shape[:-1] + (3,))
+    return quaternion_to_matrix(quaternion_wxyz)[..., :, 0]
 
 
-def add_directions(log, truth, sigma_deg: float = DEFAULT_DIRECTION_STD_DEG, rng=None):
-    """A copy of ``log`` (InsertionLog) with 5-DoF columns simulated from ``truth`` (PoseTrack,
-    same frame as the log): the true sensor axis turned by a random small rotation about an
-    axis perpendicular to it, angle ~ N(0, sigma) per perpendicular axis; missing where the
-    position is missing."""
-    from dataclasses import replace
-
+def add_directions(log: InsertionLog, truth: PoseTrack, sigma_deg: float = DEFAULT_DIRECTION_STD_DEG,
+                   rng=None) -> InsertionLog:
+    """A copy of ``log`` with 5-DoF columns simulated from ``truth`` (same frame as the log):
+    the true sensor axis turned by a random small rotation about an axis perpendicular to
+    it, angle ~ N(0, sigma) per perpendicular axis; missing where the position is missing."""
     rng = np.random.default_rng(rng)
     u = directions_from_track(truth.quaternion)
     T, N, _ = u.shape
@@ -151,3 +152,26 @@ def add_directions(log, truth, sigma_deg: float = DEFAULT_DIRECTION_STD_DEG, rng
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
     v[~log.valid] = np.nan
     return replace(log, directions=v)
+
+
+def append_direction_rows(log: InsertionLog, insertion_frame: np.ndarray, z: np.ndarray, valid: np.ndarray,
+                          R_pos: np.ndarray, var_u: float):
+    """The position measurements z ndarray(T, 3N), valid ndarray(T, 3N) with the log's 5-DoF
+    axes (when it has them) appended, rotated into the insertion frame.
+
+    Returns (z, valid, R, with_dir): R block diagonal, ``R_pos`` for the positions and
+    ``var_u`` for each axis component; with_dir False (and z, valid unchanged) without axes.
+    """
+    n_pos = z.shape[1]
+    with_dir = log.directions is not None
+    if with_dir:
+        d = log.directions
+        dv = ~np.isnan(d).any(axis=2) & log.valid
+        u = rotate_vectors(insertion_frame, np.where(dv[..., None], d, 0.0))
+        z = np.concatenate([z, u.reshape(len(log), -1)], axis=1)
+        valid = np.concatenate([valid, np.repeat(dv, 3, axis=1)], axis=1)
+    m = z.shape[1]
+    R = np.zeros((m, m))
+    R[:n_pos, :n_pos] = R_pos
+    R[n_pos:, n_pos:] = var_u * np.eye(m - n_pos)
+    return np.ascontiguousarray(z), np.ascontiguousarray(valid), R, with_dir

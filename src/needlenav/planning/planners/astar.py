@@ -25,9 +25,9 @@ and A* takes no part in the failure-rate comparison; it is the reference for len
 clearance only.
 
 Kernel: a numba-compiled A* with a binary heap over the flat lattice (``engine="numba"``,
-the default when numba is installed). Without numba the same search runs as Dijkstra
-through ``scipy.sparse.csgraph`` on the usable nodes (``engine="scipy"``): same optimum,
-slower, and a memory cost of 13 edges per node.
+the default). The reference is the same search as Dijkstra through ``scipy.sparse.csgraph``
+on the usable nodes (``engine="scipy"``, also taken when the kernel's heap overflows): same
+optimum, slower, and a memory cost of 13 edges per node.
 """
 
 from __future__ import annotations
@@ -36,12 +36,15 @@ import functools
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from ...errors import NoFeasiblePathError
+from ...geometry.polyline import densify
 from ..problem import PathResult, PlanningProblem
-from ..verify import VERIFY_STEP_MM, densify
-from .rg_rrt import workspace_box
+from ..verify import VERIFY_STEP_MM
 
 GRID_MM = 1.3
 OUTPUT_SPACING_MM = 0.5
@@ -50,98 +53,79 @@ _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in 
                      if (a, b, c) != (0, 0, 0)], dtype=np.int64)
 
 
-def _compile_kernel():
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return None
-    from numba import njit
-
-    @njit(cache=True)
-    def astar(free, shape, start, goal, offsets, steps, goal_xyz, h):
-        n = free.size
-        nx, ny, nz = shape[0], shape[1], shape[2]
-        g = np.full(n, np.inf)
-        parent = np.full(n, -1, np.int64)
-        closed = np.zeros(n, np.bool_)
-        cap = 4 * n + 1  # lazy deletion: a node is re-pushed when its g improves
-        heap_f = np.empty(cap)
-        heap_v = np.empty(cap, np.int64)
-        size = 0
-        g[start] = 0.0
-        # push start
-        heap_f[0] = 0.0
-        heap_v[0] = start
-        size = 1
-        while size > 0:
-            # pop min
-            v = heap_v[0]
-            size -= 1
-            lf, lv = heap_f[size], heap_v[size]
-            i = 0
-            while True:
-                c = 2 * i + 1
-                if c >= size:
-                    break
-                if c + 1 < size and heap_f[c + 1] < heap_f[c]:
-                    c += 1
-                if heap_f[c] < lf:
-                    heap_f[i], heap_v[i] = heap_f[c], heap_v[c]
-                    i = c
-                else:
-                    break
-            heap_f[i], heap_v[i] = lf, lv
-            if closed[v]:
+@numba.njit(cache=True)
+def _astar(free, shape, start, goal, offsets, steps, goal_xyz, h):
+    n = free.size
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    g = np.full(n, np.inf)
+    parent = np.full(n, -1, np.int64)
+    closed = np.zeros(n, np.bool_)
+    cap = 4 * n + 1  # lazy deletion: a node is re-pushed when its g improves
+    heap_f = np.empty(cap)
+    heap_v = np.empty(cap, np.int64)
+    size = 0
+    g[start] = 0.0
+    # push start
+    heap_f[0] = 0.0
+    heap_v[0] = start
+    size = 1
+    while size > 0:
+        # pop min
+        v = heap_v[0]
+        size -= 1
+        lf, lv = heap_f[size], heap_v[size]
+        i = 0
+        while True:
+            c = 2 * i + 1
+            if c >= size:
+                break
+            if c + 1 < size and heap_f[c + 1] < heap_f[c]:
+                c += 1
+            if heap_f[c] < lf:
+                heap_f[i], heap_v[i] = heap_f[c], heap_v[c]
+                i = c
+            else:
+                break
+        heap_f[i], heap_v[i] = lf, lv
+        if closed[v]:
+            continue
+        closed[v] = True
+        if v == goal:
+            return parent, g[goal], False
+        vx = v // (ny * nz)
+        vy = (v // nz) % ny
+        vz = v % nz
+        for k in range(offsets.shape[0]):
+            x = vx + offsets[k, 0]
+            y = vy + offsets[k, 1]
+            z = vz + offsets[k, 2]
+            if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
                 continue
-            closed[v] = True
-            if v == goal:
-                return parent, g[goal], False
-            vx = v // (ny * nz)
-            vy = (v // nz) % ny
-            vz = v % nz
-            for k in range(offsets.shape[0]):
-                x = vx + offsets[k, 0]
-                y = vy + offsets[k, 1]
-                z = vz + offsets[k, 2]
-                if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                    continue
-                u = (x * ny + y) * nz + z
-                if not free[u] or closed[u]:
-                    continue
-                cand = g[v] + steps[k]
-                if cand < g[u]:
-                    g[u] = cand
-                    parent[u] = v
-                    dx = (x - goal_xyz[0]) * h
-                    dy = (y - goal_xyz[1]) * h
-                    dz = (z - goal_xyz[2]) * h
-                    f = cand + np.sqrt(dx * dx + dy * dy + dz * dz)
-                    if size >= cap:
-                        return parent, np.inf, True  # heap full: the caller falls back to Dijkstra
-                    # push
-                    i = size
-                    size += 1
-                    while i > 0:
-                        p = (i - 1) // 2
-                        if heap_f[p] > f:
-                            heap_f[i], heap_v[i] = heap_f[p], heap_v[p]
-                            i = p
-                        else:
-                            break
-                    heap_f[i], heap_v[i] = f, u
-        return parent, np.inf, False
-
-    return astar
-
-
-_KERNEL = None
-
-
-def _kernel():
-    global _KERNEL  # a cache of the compiled function, not state that changes any result
-    if _KERNEL is None:
-        _KERNEL = _compile_kernel() or False
-    return _KERNEL or None
+            u = (x * ny + y) * nz + z
+            if not free[u] or closed[u]:
+                continue
+            cand = g[v] + steps[k]
+            if cand < g[u]:
+                g[u] = cand
+                parent[u] = v
+                dx = (x - goal_xyz[0]) * h
+                dy = (y - goal_xyz[1]) * h
+                dz = (z - goal_xyz[2]) * h
+                f = cand + np.sqrt(dx * dx + dy * dy + dz * dz)
+                if size >= cap:
+                    return parent, np.inf, True  # heap full: the caller falls back to Dijkstra
+                # push
+                i = size
+                size += 1
+                while i > 0:
+                    p = (i - 1) // 2
+                    if heap_f[p] > f:
+                        heap_f[i], heap_v[i] = heap_f[p], heap_v[p]
+                        i = p
+                    else:
+                        break
+                heap_f[i], heap_v[i] = f, u
+    return parent, np.inf, False
 
 
 @dataclass(frozen=True)
@@ -150,7 +134,7 @@ class AStarPlanner:
 
     margin_mm: float | None = None  # None: the needle radius
     grid_mm: float = GRID_MM
-    engine: str = "auto"  # "auto" | "numba" | "scipy"
+    engine: str = "auto"  # "auto" (= "numba") | "numba" | "scipy" (the Dijkstra reference)
     shortcut: bool = True  # string-pull the lattice path (see module docstring)
     name: str = "astar"
     curvature_bounded: bool = False
@@ -192,13 +176,7 @@ class AStarPlanner:
         raise NoFeasiblePathError("astar: no lattice path")  # pragma: no cover - loop always returns or raises
 
     def _engine(self) -> str:
-        if self.engine == "scipy":
-            return "scipy"
-        if _kernel() is not None:
-            return "numba"
-        if self.engine == "numba":
-            raise NoFeasiblePathError("astar: engine 'numba' requested but numba is not installed")
-        return "scipy"
+        return "scipy" if self.engine == "scipy" else "numba"
 
     def _search(self, problem, grid, free, shape, h, lo, engine):
         scene, r = problem.scene, problem.needle.radius_mm
@@ -211,7 +189,7 @@ class AStarPlanner:
         if engine == "numba":
             steps = np.linalg.norm(_OFFSETS, axis=1) * h
             goal_xyz = np.array(np.unravel_index(goal, tuple(shape)), dtype=np.int64)
-            parent, cost, overflow = _kernel()(free, shape, start, goal, _OFFSETS, steps, goal_xyz, h)
+            parent, cost, overflow = _astar(free, shape, start, goal, _OFFSETS, steps, goal_xyz, h)
             if overflow:
                 chain, cost = _dijkstra(free, shape, start, goal, h)
                 chain.reverse()
@@ -234,7 +212,7 @@ def _lattice(scene, h: float, r: float):
 
     Cached per process (the scene is immutable): every entry point of a benchmark reuses it.
     """
-    lo, hi = workspace_box(scene)
+    lo, hi = scene.workspace_box
     shape = np.floor((hi - lo) / h).astype(np.int64) + 1
     axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -258,7 +236,7 @@ def shortcut(scene, r: float, path: np.ndarray, margin: float, step: float = 0.2
         while j > i + 1:
             need = min(margin, float(sc_nodes[i:j + 1].min()))
             seg = densify(path[[i, j]], step)
-            if np.all(scene.surface_clearance(seg, r) >= need) and np.all(scene.inside_workspace(seg)):
+            if scene.is_free(seg, r, need).all():
                 break
             j -= 1
         kept.append(j)
@@ -268,8 +246,7 @@ def shortcut(scene, r: float, path: np.ndarray, margin: float, step: float = 0.2
 
 def _polyline_free(scene, r: float, path: np.ndarray) -> bool:
     """The hard constraints of CONTRACTS §2 on the polyline ``path``, sampled every 0.1 mm."""
-    seg = densify(path, VERIFY_STEP_MM)
-    return bool(np.all(scene.inside_workspace(seg)) and np.all(scene.surface_clearance(seg, r) >= 0))
+    return bool(scene.is_free(densify(path, VERIFY_STEP_MM), r).all())
 
 
 def _attach(scene, r, grid, free, point):
@@ -277,17 +254,13 @@ def _attach(scene, r, grid, free, point):
     idx = np.flatnonzero(free)
     d = np.linalg.norm(grid[idx] - point, axis=1)
     for j in idx[np.argsort(d)[:64]]:
-        seg = densify(np.vstack([point, grid[j]]), 0.1)
-        if np.all(scene.surface_clearance(seg, r) >= 0) and np.all(scene.inside_workspace(seg)):
+        if scene.is_free(densify(np.vstack([point, grid[j]]), VERIFY_STEP_MM), r).all():
             return int(j)
     return None
 
 
 def _dijkstra(free, shape, start, goal, h):
-    """Fallback without numba: Dijkstra on the usable nodes with scipy.sparse.csgraph."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
+    """The reference search (and the kernel's overflow fallback): Dijkstra on the usable nodes."""
     flat = np.flatnonzero(free)
     local = np.full(free.size, -1, dtype=np.int64)
     local[flat] = np.arange(len(flat))

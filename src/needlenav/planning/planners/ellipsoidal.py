@@ -1,7 +1,7 @@
 """The ellipsoidal baseline: Favaro et al. 2018b as described in thesis §3.2.2 and §3.4.2.
 
 Raw paths come from the *same* RRT* as the KSV planner, with the same safety margin while
-searching (1 mm, ramped with slope 0.2 from EP and TP; ``rrt_star.FreeSpace``), (:func:`~needlenav.planning.rrt_star.
+searching (1 mm, ramped with slope 0.2 from EP and TP; ``validity.FreeSpace``), (:func:`~needlenav.planning.rrt_star.
 grow_raw_paths`: 1.3 mm grid samples in random order, 40 mm maximum edge, TP offered with
 probability 10 %, at most 1000 samples, every shorter EP→TP path recorded as sol_j, at most
 N_sol^max = 20); only the sample region differs: an ellipsoid with foci EP and TP
@@ -36,7 +36,11 @@ import numpy as np
 
 from ...errors import NoFeasiblePathError
 from ...geometry.cardinal_spline import CardinalSpline
+from ..metrics import path_cost
 from ..problem import PathResult, PlanningProblem
+from ..rrt_star import GridSampler, RRTStarParams, grow_raw_paths
+from ..search_volume import EllipsoidRegion
+from ..validity import FreeSpace
 
 CHECK_SPACING_MM = 0.25
 
@@ -46,9 +50,6 @@ class GrowingEllipsoid:
 
     def __init__(self, problem: PlanningProblem, free, semi_minor_mm: float = 10.0, factor: float = 1.5,
                  spacing_mm: float = 1.3):
-        from ..rrt_star import GridSampler
-        from ..search_volume import EllipsoidRegion
-
         self.factor = float(factor)
         self.region = EllipsoidRegion(np.asarray(problem.entry, float), np.asarray(problem.target, float),
                                       float(semi_minor_mm))
@@ -104,8 +105,6 @@ class EllipsoidalPlanner:
 
     def raw_paths(self, problem: PlanningProblem, rng) -> tuple[list[np.ndarray], dict]:
         """The raw paths sol_j (list of ndarray(K,3)) and search info."""
-        from ..rrt_star import FreeSpace, RRTStarParams, grow_raw_paths
-
         free = FreeSpace(problem, self.search_margin_mm, self.margin_slope)
         stream = GrowingEllipsoid(problem, free, self.semi_minor_mm, self.growth)
         params = RRTStarParams(max_samples=self.max_samples, max_solutions=self.max_solutions)
@@ -118,8 +117,8 @@ class EllipsoidalPlanner:
         sols, info = self.raw_paths(problem, rng)
         t_raw = time.perf_counter() - t0
         if not sols:
-            raise _failure(f"ellipsoidal: the RRT* found no raw path (ellipsoid grown {info['reshapes']} times)",
-                           {"raw_paths": t_raw, "total": time.perf_counter() - t0})
+            raise NoFeasiblePathError(f"ellipsoidal: the RRT* found no raw path "
+                                      f"(ellipsoid grown {info['reshapes']} times)")
         kmax, r = problem.needle.kmax_per_mm, problem.needle.radius_mm
         best, best_cost, reasons = None, np.inf, {"curvature": 0, "clearance": 0}
         for sol in sols:
@@ -127,33 +126,18 @@ class EllipsoidalPlanner:
             if kappa.max() > kmax:
                 reasons["curvature"] += 1
                 continue
-            if not (np.all(problem.scene.inside_workspace(pts))
-                    and np.all(problem.scene.surface_clearance(pts, r) >= 0)):
+            if not problem.scene.is_free(pts, r).all():
                 reasons["clearance"] += 1
                 continue
-            cost = _f_cost(problem, pts, float(kappa.max()))
+            cost = float(path_cost(problem, pts, float(kappa.max())))  # F_cost with the KSV planner's weights
             if cost < best_cost:
                 best, best_cost = (pts, kappa), cost
-        t_total = time.perf_counter() - t0
-        timing = {"raw_paths": t_raw, "smoothing": t_total - t_raw, "total": t_total}
         if best is None:
-            raise _failure(
+            raise NoFeasiblePathError(
                 f"ellipsoidal: none of the {len(sols)} cardinal-spline paths is feasible "
-                f"({reasons['curvature']} over k_max, {reasons['clearance']} too close to an obstacle)", timing)
+                f"({reasons['curvature']} over k_max, {reasons['clearance']} too close to an obstacle)")
+        t_total = time.perf_counter() - t0
         pts, kappa = best
         info.update(raw_paths=len(sols), spline_k_max_per_mm=float(kappa.max()))
-        return PathResult(points=pts, curve=None, timing_s=timing, info=info)
-
-
-def _failure(message: str, timing: dict) -> NoFeasiblePathError:
-    """The failure, carrying its stage times (``timing_s``) for the benchmark's Table 3.3."""
-    err = NoFeasiblePathError(message)
-    err.timing_s = dict(timing)
-    return err
-
-
-def _f_cost(problem: PlanningProblem, points: np.ndarray, k_max: float) -> float:
-    """F_cost of thesis §3.3.4 with the KSV planner's weights (planning.cost)."""
-    from ..cost import path_cost
-
-    return float(path_cost(problem, points, k_max))
+        return PathResult(points=pts, curve=None,
+                          timing_s={"raw_paths": t_raw, "smoothing": t_total - t_raw, "total": t_total}, info=info)

@@ -12,7 +12,7 @@ For one entry point (:meth:`KSVPlanner.plan`):
    resampled every ``output_spacing_mm`` along the curve and *verified*
    (:func:`..verify.verify_path`, 0.1 mm, CONTRACTS §2) — the first that passes is that
    raw path's candidate;
-4. the candidate with the lowest F_cost (:mod:`..cost`) is the entry point's path.
+4. the candidate with the lowest F_cost (:mod:`..metrics`) is the entry point's path.
 
 Safety margin (our d_safe): the raw-path search keeps surface clearance >=
 ``search_margin_mm`` (1 mm) and the EOP >= ``eop_margin_mm`` (0.5 mm), both ramping
@@ -32,16 +32,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ..cost import CostWeights
+from ...geometry import polyline
+from ...geometry.frames import chord_frame
 from ..eop import EOPParams, optimise_raw_path_all
-from ..metrics import path_metrics
+from ..metrics import CostWeights, path_metrics
 from ..problem import PathResult, PlanningProblem
-from ..rrt_star import FreeSpace, GridSampler, RRTStarParams, grow_raw_paths
+from ..rrt_star import GridSampler, RRTStarParams, grow_raw_paths
 from ..search_volume import EllipsoidRegion, KinematicSearchVolume
+from ..validity import FreeSpace
 from ..verify import verify_path
 
 
@@ -61,26 +64,20 @@ class KSVParams:
     give_up_after: int = 5  # consecutive raw paths without a feasible NURBS before an attempt is abandoned
 
 
+class RawPathFamily(Enum):
+    """Closed-form raw paths tried instead of a search region (the value names them in reasons)."""
+
+    ARCS = "arcs"  # constant-curvature arcs in any plane through EP and TP: arc_raw_paths
+    BEZIERS = "cubic curves"  # cubic Bezier C- and S-curves: bezier_raw_paths
+
+
 @dataclass(frozen=True)
 class _Attempt:
-    region: object  # a search region, or ARCS for the constant-curvature arc family
+    region: object  # a search region (contains, bounds, describe), or a RawPathFamily
     search_margin: float
     eop_margin: float
     label: str
 
-
-ARCS = "arcs"
-BEZIERS = "cubic curves"
-
-
-def _chord_frame(entry: np.ndarray, target: np.ndarray):
-    chord = target - entry
-    length = float(np.linalg.norm(chord))
-    u = chord / length
-    helper = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    a = np.cross(u, helper)
-    a /= np.linalg.norm(a)
-    return u, a, np.cross(u, a), length
 
 
 def arc_raw_paths(problem: PlanningProblem, free: FreeSpace, kmax_fraction: float = 0.95, n_curvatures: int = 8,
@@ -100,7 +97,7 @@ def arc_raw_paths(problem: PlanningProblem, free: FreeSpace, kmax_fraction: floa
     extent at D = 78 mm is 7.6 mm, a k_max arc bulges 11.5 mm).
     """
     entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
-    u, a, b, L = _chord_frame(entry, target)
+    u, a, b, L = chord_frame(entry, target, helper="z")
     kmax = problem.needle.kmax_per_mm * kmax_fraction
     found = []
     for j in range(1, n_curvatures + 1):
@@ -118,7 +115,7 @@ def arc_raw_paths(problem: PlanningProblem, free: FreeSpace, kmax_fraction: floa
         ok = free.points_free(pts).all(axis=1)
         c = np.cos(half)
         for i in np.flatnonzero(ok):
-            sc, _ = free.surface_clearance_inside(pts[i])
+            sc = problem.scene.surface_clearance(pts[i], problem.needle.radius_mm)
             apex = centre[i] + (R / c) * n[i]  # where the end tangents meet
             wq = (1.0 + 2.0 * c) / 3.0
             q1 = (entry + 2.0 * c * apex) / (1.0 + 2.0 * c)
@@ -143,7 +140,7 @@ def bezier_raw_paths(problem: PlanningProblem, free: FreeSpace, angles_deg=(5, 1
     cubic is a NURBS of unit weights, so the EOP starts from a feasible individual.
     """
     entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
-    u, a, b, L = _chord_frame(entry, target)
+    u, a, b, L = chord_frame(entry, target, helper="z")
     dirs = [u]
     for ang in np.radians(angles_deg):
         for phi in np.arange(n_azimuths) * 2 * np.pi / n_azimuths:
@@ -167,13 +164,18 @@ def bezier_raw_paths(problem: PlanningProblem, free: FreeSpace, angles_deg=(5, 1
     idx = np.flatnonzero(ok)
     if len(idx):
         idx = idx[free.points_free(pts[idx]).all(axis=1)]
-    lengths = np.linalg.norm(np.diff(pts[idx], axis=1), axis=-1).sum(axis=1)
+    lengths = polyline.length(pts[idx])
     order = idx[np.argsort(lengths, kind="stable")][:keep]
     return [(np.stack([entry, P1[i], P2[i], target]), np.ones(4)) for i in order]
 
 
+_FAMILIES = {RawPathFamily.ARCS: arc_raw_paths, RawPathFamily.BEZIERS: bezier_raw_paths}
+_FAMILY_TEXT = {RawPathFamily.ARCS: "constant-curvature arcs in any plane through entry and target",
+                RawPathFamily.BEZIERS: "cubic Bezier C- and S-curves between tangent cones at entry and target"}
+
+
 class KSVPlanner:
-    """Planner protocol (planning.base): ``plan(problem, rng) -> PathResult``."""
+    """Planner protocol (planning.problem.Planner): ``plan(problem, rng) -> PathResult``."""
 
     name = "ksv"
     curvature_bounded = True
@@ -187,22 +189,23 @@ class KSVPlanner:
         entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
         ksv = KinematicSearchVolume.build(entry, target, problem.needle.kmax_per_mm)
         ellipsoid = EllipsoidRegion(entry, target, p.fallback_semi_minor_mm)
-        low = p.fallback_margin_mm
+        arcs, curves = RawPathFamily.ARCS, RawPathFamily.BEZIERS
+        high, low = (p.search_margin_mm, p.eop_margin_mm), (p.fallback_margin_mm, p.fallback_margin_mm)
         if ksv is None:
             label = "ellipsoid (|TP - EP| >= sqrt(8)/k_max: no kinematic search volume)"
-            return [_Attempt(ellipsoid, p.search_margin_mm, p.eop_margin_mm, label),
-                    _Attempt(ellipsoid, low, low, label + ", no margin"),
-                    _Attempt(ARCS, p.search_margin_mm, p.eop_margin_mm, "free-heading arcs after ellipsoid failure"),
-                    _Attempt(ARCS, low, low, "free-heading arcs after ellipsoid failure, no margin")]
-        out = [_Attempt(ksv, p.search_margin_mm, p.eop_margin_mm, "ksv"),
-               _Attempt(ksv, low, low, "ksv, no margin")]
+            return [_Attempt(ellipsoid, *high, label),
+                    _Attempt(ellipsoid, *low, label + ", no margin"),
+                    _Attempt(arcs, *high, "free-heading arcs after ellipsoid failure"),
+                    _Attempt(arcs, *low, "free-heading arcs after ellipsoid failure, no margin")]
+        out = [_Attempt(ksv, *high, "ksv"),
+               _Attempt(ksv, *low, "ksv, no margin")]
         if p.widen_on_failure:
-            out += [_Attempt(ARCS, p.search_margin_mm, p.eop_margin_mm, "free-heading arcs after ksv failure"),
-                    _Attempt(ARCS, low, low, "free-heading arcs after ksv failure, no margin"),
-                    _Attempt(BEZIERS, p.search_margin_mm, p.eop_margin_mm, "cubic C/S-curves after ksv failure"),
-                    _Attempt(BEZIERS, low, low, "cubic C/S-curves after ksv failure, no margin"),
-                    _Attempt(ellipsoid, p.search_margin_mm, p.eop_margin_mm, "ellipsoid after ksv failure"),
-                    _Attempt(ellipsoid, low, low, "ellipsoid after ksv failure, no margin")]
+            out += [_Attempt(arcs, *high, "free-heading arcs after ksv failure"),
+                    _Attempt(arcs, *low, "free-heading arcs after ksv failure, no margin"),
+                    _Attempt(curves, *high, "cubic C/S-curves after ksv failure"),
+                    _Attempt(curves, *low, "cubic C/S-curves after ksv failure, no margin"),
+                    _Attempt(ellipsoid, *high, "ellipsoid after ksv failure"),
+                    _Attempt(ellipsoid, *low, "ellipsoid after ksv failure, no margin")]
         return out
 
     def plan(self, problem: PlanningProblem, rng) -> PathResult:
@@ -228,12 +231,11 @@ class KSVPlanner:
         search_free = FreeSpace(problem, attempt.search_margin, p.margin_slope)
         eop_free = FreeSpace(problem, attempt.eop_margin, p.margin_slope)
         t, c = time.perf_counter(), time.process_time()
-        if attempt.region is ARCS or attempt.region is BEZIERS:
-            family = arc_raw_paths if attempt.region is ARCS else bezier_raw_paths
-            raws = family(problem, search_free)[::-1]  # the loop below takes the last first
+        family = attempt.region if isinstance(attempt.region, RawPathFamily) else None
+        if family is not None:
+            raws = _FAMILIES[family](problem, search_free)[::-1]  # the loop below takes the last first
             n_grid = 0
-            region_text = ("constant-curvature arcs in any plane through entry and target" if attempt.region is ARCS
-                           else "cubic Bezier C- and S-curves between tangent cones at entry and target")
+            region_text = _FAMILY_TEXT[family]
         else:
             sampler = GridSampler(problem, attempt.region, search_free, p.rrt.grid_spacing_mm)
             n_grid = sampler.size
@@ -242,8 +244,8 @@ class KSVPlanner:
         timing["raw_paths"] += time.perf_counter() - t
         timing["cpu_raw_paths"] += time.process_time() - c
         if not raws:
-            if attempt.region is ARCS or attempt.region is BEZIERS:
-                return None, f"no free {attempt.region}"
+            if family is not None:
+                return None, f"no free {family.value}"
             return None, f"no raw path ({n_grid} free grid samples)"
         # shortest raw path first; consecutive raw paths differ little, so after
         # `give_up_after` EOP failures in a row the attempt is abandoned

@@ -1,15 +1,15 @@
 """OMPL peers: the planners a user would otherwise pick today (OMPL 2.x Python bindings).
 
 OMPL is an optional extra: ``ompl`` is imported when a planner of this module first plans,
-so the package imports and runs without it (``get_planner`` then reports the missing
-dependency).
+so the package imports and runs without it (``registry.get_planner`` then reports the
+missing dependency).
 
 (a) ℝ³ planners — RRT* (Karaman & Frazzoli 2011), BIT* (Gammell et al. 2015) and Informed
 RRT* (Gammell et al. 2014) — in a ``RealVectorStateSpace(3)`` bounded by the workspace's box,
 with path length as the objective and the same validity test as our raw-path search: a
 state is valid when it lies in the workspace and its surface clearance (trilinear
 clearance − needle radius, CONTRACTS §2) is ≥ the KSV planner's search margin d_safe(q)
-(1 mm, ramped from EP and TP with slope 0.2, ``planning.rrt_star.FreeSpace``); motions are
+(1 mm, ramped from EP and TP with slope 0.2, ``planning.validity.FreeSpace``); motions are
 checked by OMPL's discrete motion validator every 0.25 mm. The solution is shortcut with
 OMPL's ``PathSimplifier`` (rope shortcut, then reduce vertices; same validity test), as an
 OMPL user would. The piece-wise linear result is not curvature-feasible, so it goes through our EOP (:mod:`needlenav.planning.eop`, the
@@ -54,23 +54,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...errors import BadInputError, NoFeasiblePathError
+from ...errors import NoFeasiblePathError
+from ...geometry.frames import chord_transform
+from ..eop import optimise_raw_path_all
 from ..problem import PathResult, PlanningProblem
-from .rg_rrt import workspace_box
+from ..validity import FieldLookup, FreeSpace
+from ..verify import verify_path
 
 CHECK_SPACING_MM = 0.25
 OUTPUT_SPACING_MM = 0.4
 
 _SEEDED = []  # OMPL's RNG seed can only be set once per process; remember that it was
-
-
-def require_ompl(name: str) -> None:
-    """BadInputError naming the extra when the ``ompl`` package is missing."""
-    try:
-        import ompl  # noqa: F401
-    except ImportError:
-        raise BadInputError(f"planner {name!r} needs the optional dependency ompl "
-                            "(pip install 'needlenav[ompl]')") from None
 
 
 def _ompl():
@@ -88,66 +82,6 @@ def _seed_ompl(ou, rng: np.random.Generator) -> None:
         _SEEDED.append(True)
 
 
-class PointTest:
-    """Scalar validity test for OMPL callbacks: inside the workspace and surface clearance >= 0.
-
-    The same definitions as ``Scene.inside_workspace`` (nearest voxel of the mask) and the
-    trilinear clearance of ``ClearanceField`` (CONTRACTS §2), written for one point at a time
-    because OMPL calls back once per state.
-    """
-
-    def __init__(self, scene, needle_radius_mm: float, transform: np.ndarray | None = None,
-                 margin_mm: float = 0.0, slope: float = 0.2, entry=None, target=None):
-        vol = scene.obstacles
-        inv = np.linalg.inv(vol.affine)
-        if transform is not None:  # points arrive in a local frame: world = transform @ local
-            inv = inv @ transform
-        self.m = [[float(v) for v in row] for row in inv[:3]]
-        self.grid = np.asarray(scene.clearance.clearance_grid, dtype=np.float64)
-        self.mask = scene.workspace_mask
-        self.shape = tuple(int(s) for s in vol.shape)
-        self.need = float(needle_radius_mm)
-        # the KSV search's safety margin d_safe(q) = min(margin, slope * min(|q-EP|, |q-TP|))
-        # (planning.rrt_star.FreeSpace), in the caller's frame
-        self.margin, self.slope = float(margin_mm), float(slope)
-        self.ends = [tuple(float(v) for v in p) for p in (entry, target)] if margin_mm > 0 else []
-
-    def __call__(self, x: float, y: float, z: float) -> bool:
-        m = self.m
-        need = self.need
-        if self.ends:
-            (ax, ay, az), (bx, by, bz) = self.ends
-            depth = min(math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2),
-                        math.sqrt((x - bx) ** 2 + (y - by) ** 2 + (z - bz) ** 2))
-            need += min(self.margin, self.slope * depth)
-        i = m[0][0] * x + m[0][1] * y + m[0][2] * z + m[0][3]
-        j = m[1][0] * x + m[1][1] * y + m[1][2] * z + m[1][3]
-        k = m[2][0] * x + m[2][1] * y + m[2][2] * z + m[2][3]
-        nx, ny, nz = self.shape
-        if not (-0.5 <= i <= nx - 0.5 and -0.5 <= j <= ny - 0.5 and -0.5 <= k <= nz - 0.5):
-            return False
-        if not self.mask[min(int(i + 0.5), nx - 1), min(int(j + 0.5), ny - 1), min(int(k + 0.5), nz - 1)]:
-            return False
-        # trilinear, clamped at the border like map_coordinates(mode="nearest")
-        i = min(max(i, 0.0), nx - 1.0)
-        j = min(max(j, 0.0), ny - 1.0)
-        k = min(max(k, 0.0), nz - 1.0)
-        # lower corner of the cell (the last cell for a point on the far face)
-        i0 = max(min(int(i), nx - 2), 0)
-        j0 = max(min(int(j), ny - 2), 0)
-        k0 = max(min(int(k), nz - 2), 0)
-        fi, fj, fk = i - i0, j - j0, k - k0
-        c = self.grid[i0:i0 + 2, j0:j0 + 2, k0:k0 + 2]
-        if c.shape != (2, 2, 2):
-            return bool(float(c.min()) >= need)
-        c00 = c[0, 0, 0] * (1 - fi) + c[1, 0, 0] * fi
-        c01 = c[0, 0, 1] * (1 - fi) + c[1, 0, 1] * fi
-        c10 = c[0, 1, 0] * (1 - fi) + c[1, 1, 0] * fi
-        c11 = c[0, 1, 1] * (1 - fi) + c[1, 1, 1] * fi
-        value = (c00 * (1 - fj) + c10 * fj) * (1 - fk) + (c01 * (1 - fj) + c11 * fj) * fk
-        return bool(value >= need)  # a numpy bool makes the C++ binding raise bad_cast
-
-
 @dataclass(frozen=True)
 class _OMPLR3Planner:
     """Shared ℝ³ machinery; subclasses name the OMPL planner class."""
@@ -163,14 +97,11 @@ class _OMPLR3Planner:
     curvature_bounded: bool = True
     ompl_class: str = ""
 
-    def __post_init__(self):
-        require_ompl(self.name)
-
     def raw_path(self, problem: PlanningProblem, rng) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
         """(first raw path, final raw path, timing) from OMPL; paths ndarray(K,3) or None."""
         ob, og, ou = _ompl()
         _seed_ompl(ou, rng)
-        lo, hi = workspace_box(problem.scene)
+        lo, hi = problem.scene.workspace_box
         space = ob.RealVectorStateSpace(3)
         bounds = ob.RealVectorBounds(3)
         for d in range(3):
@@ -179,9 +110,8 @@ class _OMPLR3Planner:
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
         si = ss.getSpaceInformation()
-        test = PointTest(problem.scene, problem.needle.radius_mm, margin_mm=self.search_margin_mm,
-                         slope=self.margin_slope, entry=problem.entry, target=problem.target)
-        ss.setStateValidityChecker(lambda s: test(s[0], s[1], s[2]))
+        free = FreeSpace(problem, self.search_margin_mm, self.margin_slope)
+        ss.setStateValidityChecker(lambda s: free.point_free(s[0], s[1], s[2]))
         si.setStateValidityCheckingResolution(CHECK_SPACING_MM / space.getMaximumExtent())
         start, goal = space.allocState(), space.allocState()
         for d in range(3):
@@ -216,10 +146,6 @@ class _OMPLR3Planner:
 
     def smooth(self, problem: PlanningProblem, raw: np.ndarray, rng):
         """Our EOP on an OMPL raw path, as the KSV planner does it: (points, curve) verified, or None."""
-        from ..eop import optimise_raw_path_all
-        from ..rrt_star import FreeSpace
-        from ..verify import verify_path
-
         for margin in self.eop_margins_mm:
             res = optimise_raw_path_all(problem, raw, rng, free=FreeSpace(problem, margin, self.margin_slope))
             for curve in res.curves:
@@ -281,19 +207,6 @@ class OMPLInformedRRTStarPlanner(_OMPLR3Planner):
     ompl_class: str = "InformedRRTstar"
 
 
-def axis_frame(entry: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 local->world transform: origin EP, +x along EP→TP (a right-handed frame)."""
-    x = (target - entry) / np.linalg.norm(target - entry)
-    helper = np.eye(3)[int(np.argmin(np.abs(x)))]
-    y = np.cross(x, helper)
-    y /= np.linalg.norm(y)
-    z = np.cross(x, y)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, y, z])
-    T[:3, 3] = entry
-    return T
-
-
 @dataclass(frozen=True)
 class OMPLVanaPlanner:
     """OMPL RRT in the 3D Dubins airplane space (VanaStateSpace); see the module docstring."""
@@ -306,20 +219,17 @@ class OMPLVanaPlanner:
     name: str = "ompl-vana"
     curvature_bounded: bool = True
 
-    def __post_init__(self):
-        require_ompl(self.name)
-
     def plan(self, problem: PlanningProblem, rng) -> PathResult:
         ob, og, ou = _ompl()
         rng = np.random.default_rng(rng)
         _seed_ompl(ou, rng)
         t0 = time.perf_counter()
         ep, tp = np.asarray(problem.entry, float), np.asarray(problem.target, float)
-        T = axis_frame(ep, tp)
+        T = chord_transform(ep, tp, helper="least")  # local -> world: origin EP, +x along EP→TP
         D = float(np.linalg.norm(tp - ep))
         rho = 1.0 / (self.curvature_safety * problem.needle.kmax_per_mm)
         space = ob.VanaStateSpace(rho, math.radians(self.max_pitch_deg))
-        lo, hi = workspace_box(problem.scene)
+        lo, hi = problem.scene.workspace_box
         corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
         local = (corners - ep) @ T[:3, :3]
         bounds = ob.RealVectorBounds(3)
@@ -329,10 +239,10 @@ class OMPLVanaPlanner:
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
         si = ss.getSpaceInformation()
-        test = PointTest(problem.scene, problem.needle.radius_mm, transform=T)
+        test = FieldLookup(problem.scene, problem.needle.radius_mm, transform=T)  # local points, margin 0
         # The checker must not hold `si`: si owns the checker, and a cycle through C++ is
         # invisible to Python's GC (nanobind then reports leaks at exit).
-        ss.setStateValidityChecker(lambda s: space.satisfiesBounds(s) and test(s[0], s[1], s[2]))
+        ss.setStateValidityChecker(lambda s: space.satisfiesBounds(s) and test.point_free(s[0], s[1], s[2]))
         si.setMotionValidator(ob.VanaMotionValidator(si))
         si.setStateValidityCheckingResolution(CHECK_SPACING_MM / space.getMaximumExtent())
         for tilt in (0.0, 15.0, 30.0):

@@ -45,11 +45,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import NoFeasiblePathError
+from ...geometry.frames import chord_axis
+from ...geometry.polyline import densify
 from ..problem import PathResult, PlanningProblem
-from ..verify import densify
+from ..verify import VERIFY_STEP_MM
 
 OUTPUT_SPACING_MM = 0.5
-VERIFY_STEP_MM = 0.1  # CONTRACTS §2
 
 
 def arc_to(p: np.ndarray, t: np.ndarray, q: np.ndarray, kmax: float):
@@ -94,23 +95,6 @@ def sample_arc(p: np.ndarray, t: np.ndarray, q: np.ndarray, spacing: float) -> t
     return pts, heading / np.linalg.norm(heading)
 
 
-def _free(problem: PlanningProblem, pts: np.ndarray) -> bool:
-    scene = problem.scene
-    if not np.all(scene.inside_workspace(pts)):
-        return False
-    return bool(np.all(scene.surface_clearance(pts, problem.needle.radius_mm) >= 0.0))
-
-
-def workspace_box(scene) -> tuple[np.ndarray, np.ndarray]:
-    """World-axis bounding box (lo ndarray(3), hi ndarray(3)) of the workspace voxels."""
-    mask = scene.workspace_mask
-    ijk = np.argwhere(mask)
-    lo, hi = ijk.min(axis=0), ijk.max(axis=0)
-    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])], float)
-    world = scene.obstacles.voxel_to_world(corners)
-    return world.min(axis=0), world.max(axis=0)
-
-
 @dataclass(frozen=True)
 class RGRRTPlanner:
     """Reachability-guided RRT with circular-arc edges (see the module docstring)."""
@@ -126,13 +110,13 @@ class RGRRTPlanner:
         kmax = problem.needle.kmax_per_mm
         ep = np.asarray(problem.entry, float)
         tp = np.asarray(problem.target, float)
-        lo, hi = workspace_box(problem.scene)
+        lo, hi = problem.scene.workspace_box
         cap = self.max_samples + 1
         pos = np.empty((cap, 3))
         head = np.empty((cap, 3))
         cost = np.empty(cap)
         parent = np.full(cap, -1, dtype=np.int64)
-        axis = (tp - ep) / np.linalg.norm(tp - ep)
+        axis, _ = chord_axis(ep, tp)
         pos[0], head[0], cost[0] = ep, axis, 0.0
         n = 1
         goal_node = -1
@@ -141,10 +125,8 @@ class RGRRTPlanner:
             samples += 1
             is_goal = rng.random() < self.goal_bias
             q = tp if is_goal else rng.uniform(lo, hi)
-            if not is_goal:
-                if not (problem.scene.inside_workspace(q[None])[0]
-                        and problem.scene.surface_clearance(q[None], problem.needle.radius_mm)[0] >= 0):
-                    continue
+            if not is_goal and not problem.scene.is_free(q[None], problem.needle.radius_mm)[0]:
+                continue
             # root: a straight segment into the forward half-space; other nodes: forward arcs <= kmax
             reach, _, length = arc_to(pos[1:n], head[1:n], q, kmax)
             d_root = q - ep
@@ -158,7 +140,8 @@ class RGRRTPlanner:
                     break
                 start = ep if cand == 0 else pos[cand]
                 pts, hq = sample_arc(start, d_root / root_len if cand == 0 else head[cand], q, OUTPUT_SPACING_MM)
-                if _free(problem, densify(np.vstack([start[None], pts]), VERIFY_STEP_MM)):
+                if problem.scene.is_free(densify(np.vstack([start[None], pts]), VERIFY_STEP_MM),
+                                         problem.needle.radius_mm).all():
                     best = cand
                     break
             if best < 0:

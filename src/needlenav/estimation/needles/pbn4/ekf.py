@@ -12,7 +12,7 @@ Filter (model in :mod:`needlenav.estimation.needles.pbn4.model`):
   prediction only; estimates are mapped back (p_tr = M^-1 p_ins, R_tr = Rm^T R_ins).
 
 Why roll converges slowly, and the fix (details and numbers in docs/estimation_pbn4.md,
-analysis code in :mod:`needlenav.estimation.needles.pbn4.observability`)
+analysis code in :mod:`needlenav.bench.estimation.observability`)
 ---------------------------------------------------------------------------------------
 Roll enters h only through ``R_x(phi_i)``: d q_i / d phi_i = e_x x q_i, whose size is the
 sensor's distance rho_i from the insertion axis. Two things make rho_i:
@@ -28,7 +28,7 @@ sensor's distance rho_i from the insertion axis. Two things make rho_i:
 
 Fix, in four parts, each derived from that analysis (none fitted to a test insertion):
 
-* **Process noise per state from the physics** (:data:`DEFAULT_QP`): the kinematics are
+* **Process noise per state from the physics** (:data:`.defaults.DEFAULT_QP`): the kinematics are
   driven by the encoders, so position and heading get only what the Euler discretisation
   and a 10 % error of k need; the torsion random walk about twice the largest torsion
   change per sample that the torsion law (4.41) allows (0.055 deg per 0.1 mm).
@@ -36,13 +36,14 @@ Fix, in four parts, each derived from that analysis (none fitted to a test inser
   segments' rolls are one twist of one needle plus small differences — the initial twist
   is the base's, and follow-the-leader hands each increment to every segment —
   so P0_phi = var_c 1 1^T + var_d I and 90 % of the torsion random walk is common
-  (:data:`COMMON_FRACTION`). All four sensors then inform the common twist together
+  (:data:`.defaults.COMMON_FRACTION`). All four sensors then inform the common twist together
   (four times the information of one).
 * **A torsion-rate state** (``torsion_rate=True``; :func:`make_ekf`, the ``estimate``
   default): omega, rad per mm of depth, common to the segments; segment i twists by
   omega times its *own* advance (follow-the-leader: phi_i = Phi(l_i), so a segment pushed
   ahead twists faster). A random walk on the angle cannot follow a sustained twist ramp
-  without lag unless its noise is large; the rate state follows it at small noise.
+  without lag unless its noise is large; the rate state follows it at small noise
+  (the filter's process model with it: :func:`step`, shared with :mod:`.adapter`).
 * **Initial roll from the first sample** (``roll_init=True``): at the first row the needle
   is straight at the origin (CONTRACTS §4), so each sensor's position rotated about x
   against its nominal lumen position is a direct measurement of the twist; the four are
@@ -59,89 +60,79 @@ thesis's filter as written, the baseline of the benchmark.
 Speed: the whole loop is one numba-compiled function on the compiled steps of
 :mod:`needlenav.estimation.filters.kalman`; :func:`run_reference` runs the same model through the
 readable :class:`~needlenav.estimation.filters.kalman.ExtendedKalmanFilter` (tests compare them).
+
+``needlenav estimate --filter ekf`` is :func:`make_monitored_ekf`: :func:`make_ekf`'s filter on
+the sensor positions (5-DoF axes in the log are not used) with the confidence columns of
+:mod:`needlenav.estimation.filters.monitoring`.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 from numba import njit
 
 from ....errors import BadInputError
+from ....geometry.frames import apply_inverse_transform, apply_transform, rotate_frames_inverse
+from ....geometry.rotations import rotation_to_quaternion
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.kalman import ExtendedKalmanFilter, predict_step, update_step
+from ...filters.monitoring import MonitoredFilter
 from . import model as pm
+from .defaults import (
+    ADVANCE_REF_MM,
+    COMMON_FRACTION,
+    DEFAULT_P0,
+    DEFAULT_QM_MM2,
+    DEFAULT_QP,
+    DIFFERENTIAL_ROLL_STD,
+    RATE_P0,
+    RATE_QP,
+    SCALED_STATES,
+)
 
-#: process variances (mm^2, rad^2) per 0.1 mm of insertion (ADVANCE_REF_MM; one sample of the
-#: thesis's protocol), set from the physics (module docstring):
-#: x, y, z: 0.1 um — the Euler step's error kappa dl^2 / 2 is ~2e-5 mm per 0.1 mm;
-#: theta, psi: 3e-5 rad — a 10 % error of k at kappa = 3e-3 /mm over 0.1 mm;
-#: phi: 0.1 deg — about twice the largest torsion change per 0.1 mm that (4.41) allows
-#: (0.055 deg); delta_V/H: encoder 0.01 mm; delta_t: 0.03 mm of unmodelled compression.
-_PHI_STEP = math.radians(0.1)
-DEFAULT_QP = np.array([1e-8, 1e-8, 1e-8, 1e-9, 1e-9,
-                       _PHI_STEP ** 2, _PHI_STEP ** 2, _PHI_STEP ** 2, _PHI_STEP ** 2,
-                       1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3])
-DEFAULT_QM_MM2 = 0.08
-#: initial covariance: the contract fixes the rear tip's pose at the first row (tight);
-#: torsion unknown (45 deg); offsets from the encoders.
-DEFAULT_P0 = np.array([1e-6, 1e-6, 1e-6, 1e-8, 1e-8,
-                       math.radians(45.0) ** 2, math.radians(45.0) ** 2,
-                       math.radians(45.0) ** 2, math.radians(45.0) ** 2,
-                       1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3])
-#: spread of the four initial rolls around their common value (common-mode prior)
-DIFFERENTIAL_ROLL_STD = math.radians(3.0)
-#: share of the torsion random walk common to the four segments (follow-the-leader)
-COMMON_FRACTION = 0.9
-#: the Qp variances of the pose, torsion and rate states are per this much of the rear's
-#: advance (one sample of the thesis's protocol, 1 mm/s at 10 Hz) and scale with it, so
-#: another sample rate or speed gets the same noise per mm of insertion; the offsets'
-#: variances (reset from the encoders every row) are per row.
-ADVANCE_REF_MM = 0.1
-SCALED_STATES = tuple(range(pm.IDV))          # x, y, z, theta, psi, phi_1..4 (+ omega)
 
-#: common torsion-rate state omega (rad per mm of depth): (4.41) caps |omega| at
-#: 0.55 deg/mm; its random walk can cover that whole range within one insertion
-#: (0.55 / sqrt(1000 samples) = 0.018 deg/mm per sample)
-RATE_P0 = math.radians(0.55) ** 2
-RATE_QP = math.radians(0.018) ** 2
+@njit(cache=True)
+def step(x, l_new, l_old, dl_r, k, eps):
+    """(f(x), F) of the filter's process model over one row: the transition (4.36)-(4.37) of
+    the 15 states and, when x has a 16th (the common torsion rate omega), follow-the-leader:
+    phi_i = Phi(l_i), so segment i twists by omega times its *own* advance,
+    phi_i += omega (l_i(k+1) - l_i(k)) (a segment pushed ahead twists faster); omega is a
+    random walk. l_new, l_old ndarray(4) the encoder lengths of rows k+1 and k."""
+    n = x.shape[0]
+    N = pm.N_STATE
+    xn = np.empty(n)
+    F = np.eye(n)
+    xn[:N] = pm.transition(x[:N], l_new, dl_r, k, eps)
+    F[:N, :N] = pm.transition_jacobian(x[:N], dl_r, k, eps)
+    if n > N:
+        for i in range(pm.N_SEG):
+            dli = l_new[i] - l_old[i]
+            xn[pm.IPHI + i] += x[N] * dli
+            F[pm.IPHI + i, N] = dli
+        xn[N] = x[N]
+    return xn, F
 
 
 @njit(cache=True)
 def _run(x0, P0, Qs, Qc, R, dlr, Lnew, z, valid, k, eps, offsets, gate, skip_first, xs, stds, d2s):
     """The filter loop. ``x0`` has 15 states, or 16 with the common torsion rate
-    omega (rad/mm of depth) appended: phi_i(k+1) = phi_i(k) + omega (l_i(k+1) - l_i(k)),
-    omega a random walk. ``stds[t, i]`` = sqrt(trace(G_i P G_i^T)) with the tip Jacobian G_i
+    omega (rad/mm of depth) appended (:func:`step`). ``stds[t, i]`` = sqrt(trace(G_i P G_i^T)) with the tip Jacobian G_i
     evaluated with H at the predicted state (they differ from the posterior's by the size
     of one update, far below the reported precision)."""
     T = z.shape[0]
     n = x0.shape[0]
     N = pm.N_STATE
-    rate = n > N
     Q = Qc.copy()
     x = x0.copy()
     P = P0.copy()
     angle_rows = np.zeros(pm.N_MEAS, dtype=np.bool_)
-    F = np.eye(n)
     H = np.zeros((pm.N_MEAS, n))
     G = np.zeros((pm.N_MEAS, n))
-    xn = np.empty(n)
     for t in range(T):
         if t > 0:
-            F15 = pm.transition_jacobian(x[:N], dlr[t], k, eps)
-            x15 = pm.transition(x[:N], Lnew[t], dlr[t], k, eps)
-            F[:N, :N] = F15
-            xn[:N] = x15
-            if rate:
-                for i in range(pm.N_SEG):
-                    # follow-the-leader: phi_i = Phi(l_i), so segment i twists by omega
-                    # times its own advance (a segment pushed ahead twists faster)
-                    dli = Lnew[t, i] - Lnew[t - 1, i]
-                    xn[pm.IPHI + i] += x[N] * dli
-                    F[pm.IPHI + i, N] = dli
-                xn[N] = x[N]
+            xn, F = step(x, Lnew[t], Lnew[t - 1], dlr[t], k, eps)
             # process noise per 0.1 mm of the rear's advance (see DEFAULT_QP)
             scale = max(dlr[t], 0.0) / ADVANCE_REF_MM
             for a in range(n):
@@ -225,16 +216,15 @@ class Pbn4EKF:
         p0 = self._state_vector(params, "P0", RATE_P0)
         default_p0 = np.append(DEFAULT_P0, RATE_P0) if self.torsion_rate else DEFAULT_P0
         self.P0_diag = default_p0.copy() if p0 is None else p0
-        M = np.asarray(params.insertion_frame, dtype=float)
-        self.Rm, self.tm = M[:3, :3], M[:3, 3]
+        self.M = M = np.asarray(params.insertion_frame, dtype=float)
+        Rm = M[:3, :3]
         qm = DEFAULT_QM_MM2 if params.Qm_mm2 is None else params.Qm_mm2
         qm = np.asarray(qm, dtype=float)
         R3 = np.diag(np.full(3, float(qm))) if qm.ndim == 0 else np.diag(qm)
-        R3 = self.Rm @ R3 @ self.Rm.T
+        R3 = Rm @ R3 @ Rm.T
         self.R = np.kron(np.eye(pm.N_SEG), R3)
         self.qm_scalar = float(np.trace(R3) / 3.0)
         self.gate = float(params.gate)
-        self.steps_per_s = float("nan")
 
     def _state_vector(self, params: EstimationParams, name: str, rate_default: float):
         """``Qp``/``P0`` per state: 15 values (the thesis's states; the rate state, when on,
@@ -266,7 +256,7 @@ class Pbn4EKF:
         lr = L.min(axis=1)
         dlr = np.concatenate([[0.0], np.diff(lr)])
         sens = np.where(log.valid[..., None], log.sensors, 0.0)
-        z = np.einsum("ij,tnj->tni", self.Rm, sens) + self.tm
+        z = apply_transform(self.M, sens)
         z = np.ascontiguousarray(z.reshape(len(log), pm.N_MEAS))
         valid = np.ascontiguousarray(np.repeat(log.valid, 3, axis=1))
         return L, dlr, z, valid
@@ -304,13 +294,9 @@ class Pbn4EKF:
         xs = np.zeros((T, self.n_state))
         stds = np.zeros((T, pm.N_SEG))
         d2s = np.zeros(T)
-        t0 = time.perf_counter()
         Qs, Qc = self.split_q()
         _run(x0, P0, Qs, Qc, self.R, dlr, L, z, valid, self.k, self.eps, self.offsets,
              self.gate, skip, xs, stds, d2s)
-        # filter steps per second of the last run (the compiled loop only; the first call
-        # in a process includes numba's compile or cache load)
-        self.steps_per_s = T / max(time.perf_counter() - t0, 1e-12)
         return xs, stds, d2s
 
     def run(self, log: InsertionLog) -> PoseTrack:
@@ -327,35 +313,25 @@ def make_ekf(params: EstimationParams) -> Pbn4EKF:
     return Pbn4EKF(params, roll_init=True, common_prior=True, torsion_rate=True)
 
 
+def make_monitored_ekf(params: EstimationParams, seed: int = 0) -> MonitoredFilter:
+    """``needlenav estimate --filter ekf`` for "pbn4": :func:`make_ekf`'s filter on the sensor
+    positions with frozen-sample removal and the confidence columns (``seed`` unused)."""
+    return MonitoredFilter(make_ekf(params), gate=params.gate)
+
+
 def states_to_track(t, xs, needle: pm.Pbn4Needle, insertion_frame, stds=None, extras=None) -> PoseTrack:
     """15-states ndarray(T, 15) (insertion frame) -> PoseTrack in the tracker frame."""
     M = np.asarray(insertion_frame, dtype=float)
-    Rm, tm = M[:3, :3], M[:3, 3]
     T = xs.shape[0]
     pos = np.empty((T, pm.N_SEG, 3))
     rot = np.empty((T, pm.N_SEG, 3, 3))
     for r in range(T):
         pos[r], rot[r] = pm.tip_poses(xs[r], needle)
-    pos_tr = np.einsum("ji,tnj->tni", Rm, pos - tm)
-    rot_tr = np.einsum("ji,tnjk->tnik", Rm, rot)
-    quat = pm.rotation_to_quaternion(rot_tr)
+    pos_tr = apply_inverse_transform(M, pos)
+    quat = rotation_to_quaternion(rotate_frames_inverse(M, rot))
     roll = np.degrees(xs[:, pm.IPHI:pm.IPHI + 4])
     return PoseTrack(t=np.asarray(t, dtype=float), position=pos_tr, quaternion=quat, roll_deg=roll,
                      pos_std_mm=stds, extras=dict(extras or {}))
-
-
-def _augmented(x, t, L, dlr, k, eps):
-    """f(x) and F for the 15- or 16-state vector (the rate state of ``_run``), plain Python."""
-    n = x.shape[0]
-    xn = np.array(x, dtype=float)
-    F = np.eye(n)
-    xn[:pm.N_STATE] = pm.transition(x[:pm.N_STATE], L[t], dlr[t], k, eps)
-    F[:pm.N_STATE, :pm.N_STATE] = pm.transition_jacobian(x[:pm.N_STATE], dlr[t], k, eps)
-    if n > pm.N_STATE:
-        dl = L[t] - L[t - 1]
-        xn[pm.IPHI:pm.IPHI + 4] += x[pm.N_STATE] * dl
-        F[pm.IPHI:pm.IPHI + 4, pm.N_STATE] = dl
-    return xn, F
 
 
 def run_reference(filt: Pbn4EKF, log: InsertionLog) -> np.ndarray:
@@ -378,8 +354,8 @@ def run_reference(filt: Pbn4EKF, log: InsertionLog) -> np.ndarray:
     for t in range(len(log)):
         if t > 0:
             ekf.Q = filt.q_for(dlr[t])
-            ekf.predict(None, lambda x, u, t=t: _augmented(x, t, L, dlr, k, eps)[0],
-                        lambda x, u, t=t: _augmented(x, t, L, dlr, k, eps)[1])
+            ekf.predict(None, lambda x, u, t=t: step(x, L[t], L[t - 1], dlr[t], k, eps)[0],
+                        lambda x, u, t=t: step(x, L[t], L[t - 1], dlr[t], k, eps)[1])
         if not (t == 0 and skip):
             ekf.update(z[t], h, H, valid=valid[t])
         out[t] = ekf.x

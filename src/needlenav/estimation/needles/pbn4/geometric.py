@@ -17,7 +17,7 @@ Per sample k (offline: the whole log is known):
 4. *Frame*: origin the centre-line point c = mean of the four intersections; x = v; y
    along the projection of (I_4 - c) on Q_k, toward sensor 4's lumen; z = x cross y
    (toward sensor 1, whose lumen is on +z in the model's layout, so the frame is the tip
-   frame of pbn4_model up to the segments' own roll).
+   frame of :mod:`.model` up to the segments' own roll).
 
 Per sample the result says whether the pose is defined and, if not, why (``REASONS``;
 the ``geometric_reason`` column of the track).
@@ -32,8 +32,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...data import EstimationParams, InsertionLog, PoseTrack
-from .model import N_SEG, rotation_to_quaternion
+from ....geometry.frames import apply_inverse_transform, apply_transform, rotate_frames_inverse
+from ....geometry.rotations import rotation_to_quaternion
+from ...data import EstimationParams, GeometricResult, InsertionLog, PoseTrack
+from ...metrics import euler_angles_deg
+from .model import N_SEG
 
 WINDOW_MM = 12.5
 PAIR_TOL_MM = 2.5   # one needle diameter
@@ -132,24 +135,19 @@ def geometric_poses(sensors: np.ndarray, valid: np.ndarray, depth: np.ndarray, o
 
 def run_geometric_pbn4(log: InsertionLog, params: EstimationParams):
     """The registry's ``run_geometric`` for "pbn4": a :class:`GeometricResult` (tracker frame)."""
-    from ...data import GeometricResult
-
     M = np.asarray(params.insertion_frame, dtype=float)
-    Rm, tm = M[:3, :3], M[:3, 3]
-    sens = np.einsum("ij,tnj->tni", Rm, np.where(log.valid[..., None], log.sensors, 0.0)) + tm
+    sens = apply_transform(M, np.where(log.valid[..., None], log.sensors, 0.0))
     sens[~log.valid] = np.nan
     depth = log.lengths.min(axis=1) - log.lengths[0].min()
     tips, rot, defined, reason = geometric_poses(sens, log.valid, depth, np.asarray(params.sensor_offsets_mm, float))
     code = np.array([_CODE[r or "defined"] for r in reason], dtype=float)
     T = len(log)
-    pos_tr = np.einsum("ji,tnj->tni", Rm, tips - tm)
+    pos_tr = apply_inverse_transform(M, tips)
     quat = np.full((T, N_SEG, 4), np.nan)
     roll = np.full((T, N_SEG), np.nan)
     if defined.any():
-        R_tr = np.einsum("ji,tjk->tik", Rm, rot[defined])
-        q = rotation_to_quaternion(R_tr)
+        q = rotation_to_quaternion(rotate_frames_inverse(M, rot[defined]))
         quat[defined] = q[:, None, :]
-        from ...metrics import euler_angles_deg
         roll[defined] = euler_angles_deg(rotation_to_quaternion(rot[defined]))[:, None, 0]
     track = PoseTrack(t=log.t, position=pos_tr, quaternion=quat, roll_deg=roll,
                       pos_std_mm=np.full((T, N_SEG), np.nan),

@@ -93,6 +93,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from ....geometry.rotations import mm3, mv3, rot_x, rot_y, rot_z, skew
+
 N_SEG = 4
 N_STATE = 15
 N_MEAS = 12
@@ -140,7 +142,7 @@ class Pbn4Needle:
 
 
 # --------------------------------------------------------------------------------------
-# scalar series and small rotations
+# scalar series and the rear frame's rotation (elementary rotations: geometry.rotations)
 # --------------------------------------------------------------------------------------
 
 @njit(cache=True)
@@ -165,48 +167,6 @@ def arc_series(w):
         dS = (u * cu - su) / (2.0 * u * w)
         dC = (u * su - 2.0 * (1.0 - cu)) / (2.0 * w * w)
     return S, C, D, dS, dC
-
-
-@njit(cache=True)
-def rot_x(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-@njit(cache=True)
-def rot_y(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-@njit(cache=True)
-def rot_z(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-@njit(cache=True)
-def skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-@njit(cache=True)
-def mm3(A, B):
-    """3x3 product by loops: numba's ``@`` calls BLAS, whose call overhead dominates at 3x3."""
-    C = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return C
-
-
-@njit(cache=True)
-def mv3(A, v):
-    """3x3 matrix times 3-vector by loops (see :func:`mm3`)."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
-    return out
 
 
 @njit(cache=True)
@@ -463,15 +423,3 @@ def tip_poses(x: np.ndarray, needle: Pbn4Needle) -> tuple[np.ndarray, np.ndarray
         q, R = segment_point(x, i, needle.k, needle.eps, zero)
         pos[i], rot[i] = q, R
     return pos, rot
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    R = np.asarray(R, dtype=float)
-    shape = R.shape[:-2]
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()  # (x, y, z, w)
-    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
-    q[q[:, 0] < 0] *= -1.0
-    return q.reshape(shape + (4,))

@@ -36,13 +36,16 @@ from typing import Callable
 import numpy as np
 
 from ....errors import BadInputError
-from ..torsion import TorsionParams
+from ....geometry.frames import apply_inverse_transform, rotate_frames_inverse
+from ....geometry.rotations import rotation_to_quaternion
+from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
+from ..torsion import TorsionParams, saturated_increment
+from .defaults import DEFAULT_QP
 from .model import (
     DEFAULT_SENSOR_OFFSETS,
     N_SEG,
     SEG_SIGN,
     Pbn4Needle,
-    rotation_to_quaternion,
     segment_point,
     state_from_pose,
     tip_offsets,
@@ -182,8 +185,6 @@ def torsion_field(lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray,
     and snapping to the history when it stops gives torsion *jumps* of several degrees
     within a millimetre, which no needle shows. Here every phi_i is continuous.
     """
-    from ..torsion import saturated_increment
-
     L = np.asarray(lengths, dtype=float)
     T, N = L.shape
     hist_d = [float(L[0].min()), float(L[0].max()) + 1e-12]
@@ -304,16 +305,13 @@ def simulate_pbn4(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0
 def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
              insertion_frame=None, drop_fraction: float = 0.0, initial_twist_deg: float = 0.0,
              **kwargs):
-    """One insertion as a :class:`needlenav.estimation.registry.Simulation` (log, truth, params).
+    """One insertion as a :class:`needlenav.estimation.data.Simulation` (log, truth, params).
 
     ``insertion_frame`` ndarray(4, 4) M (tracker -> insertion, default identity): the log and
     the truth are written in the tracker frame p_tr = M^-1 p_ins. ``drop_fraction`` removes
     that share of sensor samples at random (missing cells; never a whole sensor).
     Further keyword arguments go to :func:`simulate_pbn4`.
     """
-    from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
-    from .ekf import DEFAULT_QP
-
     if not (0.0 <= drop_fraction < 1.0):
         raise BadInputError(f"drop_fraction must lie in [0, 1), got {drop_fraction!r}")
     sim = simulate_pbn4(profile, sigma_mm, seed, initial_twist_deg=initial_twist_deg, **kwargs)
@@ -321,9 +319,7 @@ def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
     # a child stream for the dropouts, so the noise is the same with and without them
     rng = np.random.default_rng([int(sim.seed), 1])
     M = np.eye(4) if insertion_frame is None else np.asarray(insertion_frame, dtype=float)
-    Rm, tm = M[:3, :3], M[:3, 3]
-    to_tracker = lambda p: np.einsum("ji,...j->...i", Rm, p - tm)  # noqa: E731
-    sensors = to_tracker(sim.readings)
+    sensors = apply_inverse_transform(M, sim.readings)
     T = tr.t.shape[0]
     valid = np.ones((T, N_SEG), dtype=bool)
     if drop_fraction > 0:
@@ -332,8 +328,8 @@ def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
         sensors[~valid] = np.nan
     log = InsertionLog(t=tr.t, lengths=tr.lengths, sensors=sensors, valid=valid,
                        source=f"simulated pbn4 {profile}")
-    rot_tr = np.einsum("ji,tnjk->tnik", Rm, tr.tip_rot)
-    truth = PoseTrack(t=tr.t, position=to_tracker(tr.tip_pos), quaternion=rotation_to_quaternion(rot_tr),
+    truth = PoseTrack(t=tr.t, position=apply_inverse_transform(M, tr.tip_pos),
+                      quaternion=rotation_to_quaternion(rotate_frames_inverse(M, tr.tip_rot)),
                       roll_deg=np.degrees(tr.phi))
     prof = PROFILES[profile]
     params = EstimationParams(

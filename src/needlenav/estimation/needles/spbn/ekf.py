@@ -13,11 +13,12 @@ Initial state: the contract fixes the rear tip at the origin heading +x at the f
 variance: k1 is estimated online), torsion ``initial_roll_deg`` (default 0) with a wide
 variance because the initial twist of a real needle is unknown.
 
-Process noise: one variance per state per step (``Qp``; :data:`DEFAULT_QP` when the file
-gives none). The defaults follow the physics' scales: the torsion of the thesis's needle
+Process noise: one variance per state per step (``Qp``; :data:`.defaults.DEFAULT_QP` when
+the file gives none). The defaults follow the physics' scales: the torsion of the thesis's needle
 changes by at most ~0.055 deg per 0.1 mm step (4.41, i.e. <= 1e-3 rad/step) and its rate
 changes over ~10 mm, so phi and dphi get random walks of std 1e-4 per step and ddphi one
-of ~3e-5 rad/mm^2 per step (derivatives are per mm of cruise, see spbn_model); positions and heading small variances that absorb the Euler
+of ~3e-5 rad/mm^2 per step (derivatives are per mm of cruise, see :mod:`.model`);
+positions and heading small variances that absorb the Euler
 discretisation of (4.1); k1 a tiny one so it can still drift to its true value. (Chosen
 among powers of ten on simulated insertions with seeds other than the tests', the way
 the thesis chose Qp = 10^-j.)
@@ -26,8 +27,10 @@ Follow-the-leader coupling (our addition, ``[filter] coupling_deg``, default 1.5
 0 = the thesis's filter): the thesis's torsion hypothesis (§4.3.1) says the rear segment
 has the torsion the leader had at the same depth, i.e. tau mm of cruise earlier, tau known
 from the encoders alone (:func:`follow_lag`: when the needle's front reached the rear's
-current depth; capped at 60 mm). After each sensor update the filter applies the scalar pseudo-measurement
-``0 = phi_r - phi_l + tau dphi_l`` (first-order phi_l(l - tau)) with std ``coupling_deg``.
+current depth; capped at 60 mm). After each sensor update the filter applies the scalar
+pseudo-measurement ``0 = phi_r - phi_l + tau dphi_l`` (first-order phi_l(l - tau)) with
+std ``coupling_deg`` (its row: :func:`coupling_row`, shared with the sequential filters of
+:mod:`.adapter`).
 Why: roll is observable from a sensor only through its distance from the insertion axis
 (T' = R_x(phi) T rotates about that axis); early in the insertion that distance is just
 the 0.6 mm lateral sensor offset, and later a rear sensor can pass close to the axis
@@ -39,6 +42,10 @@ Speed: the whole filter loop is one numba-compiled function (``_run``) built on 
 generic compiled steps of :mod:`needlenav.estimation.filters.kalman`; the readable Python
 :class:`~needlenav.estimation.filters.kalman.ExtendedKalmanFilter` runs the same model in
 :func:`run_reference` (tests check both agree).
+
+``needlenav estimate --filter ekf`` is :func:`make_monitored_ekf`: this filter on the sensor
+positions (5-DoF axes in the log are not used) with the confidence columns of
+:mod:`needlenav.estimation.filters.monitoring`.
 """
 
 from __future__ import annotations
@@ -47,24 +54,21 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.spatial.transform import Rotation
 
 from ....errors import BadInputError
+from ....geometry.frames import apply_transform
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.kalman import ExtendedKalmanFilter, predict_step, update_step
+from ...filters.monitoring import MonitoredFilter
 from . import model as sm
-
-DEFAULT_QP = np.array([1e-6, 1e-6, 1e-8, 1e-8, 1e-13,
-                       1e-8, 1e-8, 1e-9,
-                       1e-8, 1e-8, 1e-9])
-DEFAULT_QM_MM2 = 0.08
-DEFAULT_COUPLING_DEG = 1.5
-DEFAULT_P0 = np.array([1e-6, 1e-6, 1e-8, 1e-8, (4e-4) ** 2,
-                       math.radians(45.0) ** 2, 0.005 ** 2, 0.0002 ** 2,
-                       math.radians(45.0) ** 2, 0.005 ** 2, 0.0002 ** 2])
-# Torsion-rate bound of the thesis's torsion model (4.41): at most
-# a (1 - 1/(1 + e^{bc})) = 0.055 deg per 0.1 mm of cruise, i.e. ~0.0096 rad/mm.
-MAX_TORSION_RATE = 0.0096
+from .defaults import (
+    DEFAULT_COUPLING_DEG,
+    DEFAULT_P0,
+    DEFAULT_QM_MM2,
+    DEFAULT_QP,
+    MAX_FOLLOW_LAG_MM,
+    MAX_TORSION_RATE,
+)
 
 
 def default_p0(delta0_mm: float) -> np.ndarray:
@@ -111,6 +115,30 @@ def follow_lag(clock: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.maximum(t - tstar, 0.0)
 
 
+def coupling_lags(lengths: np.ndarray):
+    """(lead_a ndarray(T) bool, tau ndarray(T) mm) of the follow-the-leader coupling: whether
+    segment A leads, and the lag :func:`follow_lag` in mm of cruise (capped)."""
+    L = lengths
+    lead_a = np.ascontiguousarray(L[:, 0] >= L[:, 1])
+    tau = np.minimum(follow_lag(L.min(axis=1), L), MAX_FOLLOW_LAG_MM)
+    return lead_a, tau
+
+
+@njit(cache=True)
+def coupling_row(G, lead_a, tau):
+    """The follow-the-leader pseudo-measurement 0 = phi_r - phi_l + tau dphi_l as a row:
+    writes G ndarray(11) (zeros but +1 at phi_r, -1 at phi_l, tau at dphi_l) and returns the
+    state indices (ir, il) of the rear's and the leader's phi."""
+    il = sm.IPHI_A if lead_a else sm.IPHI_B
+    ir = sm.IPHI_B if lead_a else sm.IPHI_A
+    for j in range(G.shape[0]):
+        G[j] = 0.0
+    G[ir] = 1.0
+    G[il] = -1.0
+    G[il + 1] = tau
+    return ir, il
+
+
 @njit(cache=True)
 def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_c, xs, stds, d2s):
     T = z.shape[0]
@@ -134,13 +162,7 @@ def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_
         if r_c > 0.0:
             # Follow-the-leader (thesis 4.3.1): the rear has the torsion the leader had
             # tau mm of cruise ago, phi_r = phi_l(l - tau) ~ phi_l - tau dphi_l (first order).
-            il = sm.IPHI_A if lead_a[k] else sm.IPHI_B
-            ir = sm.IPHI_B if lead_a[k] else sm.IPHI_A
-            for j in range(sm.N_STATES):
-                G[0, j] = 0.0
-            G[0, ir] = 1.0
-            G[0, il] = -1.0
-            G[0, il + 1] = tau[k]
+            ir, il = coupling_row(G[0], lead_a[k], tau[k])
             hc[0] = x[ir] - x[il] + tau[k] * x[il + 1]
             update_step(x, P, zc, hc, G, Rc, vc, ac, 0.0)
         for j in range(x.shape[0]):
@@ -171,22 +193,18 @@ class SpbnEKF:
         qp = params.check_state_vector("Qp", sm.N_STATES)
         self.Q = np.diag(DEFAULT_QP if qp is None else qp)
         p0 = params.check_state_vector("P0", sm.N_STATES)
-        self.P0_given = None if p0 is None else np.diag(p0)
-        # P0 for a log that starts aligned (kept for callers of the attribute; the filter
-        # itself uses initial_covariance(log), which looks at the log's first offset)
-        self.P0 = self.P0_given if p0 is not None else np.diag(DEFAULT_P0)
-        M = np.asarray(params.insertion_frame, dtype=float)
-        self.Rm, self.tm = M[:3, :3], M[:3, 3]
+        self.P0_given = None if p0 is None else np.diag(p0)  # else initial_covariance(log)
+        self.M = M = np.asarray(params.insertion_frame, dtype=float)
+        Rm = M[:3, :3]
         qm = DEFAULT_QM_MM2 if params.Qm_mm2 is None else params.Qm_mm2
         qm = np.asarray(qm, dtype=float)
-        Rs = np.eye(3) * float(qm) if qm.ndim == 0 else self.Rm @ np.diag(qm) @ self.Rm.T
+        Rs = np.eye(3) * float(qm) if qm.ndim == 0 else Rm @ np.diag(qm) @ Rm.T
         self.R = np.zeros((6, 6))
         self.R[:3, :3] = Rs
         self.R[3:, 3:] = Rs
         self.gate = float(params.gate)
         cdeg = DEFAULT_COUPLING_DEG if params.coupling_deg is None else params.coupling_deg
         self.r_c = math.radians(cdeg) ** 2 if cdeg > 0 else 0.0
-        self.steps_per_s = float("nan")
 
     # --- inputs ---------------------------------------------------------------------------
     def inputs(self, log: InsertionLog):
@@ -203,7 +221,7 @@ class SpbnEKF:
         ds[1:] = np.diff(lr)
         dd[1:] = np.diff(delta)
         dt[1:] = np.diff(log.t)
-        zin = np.einsum("ij,tnj->tni", self.Rm, np.nan_to_num(log.sensors)) + self.tm
+        zin = apply_transform(self.M, np.nan_to_num(log.sensors))
         z = np.ascontiguousarray(zin.reshape(len(log), 6))
         valid = np.ascontiguousarray(np.repeat(log.valid, 3, axis=1))
         x0 = np.zeros(sm.N_STATES)
@@ -220,41 +238,26 @@ class SpbnEKF:
 
     def run_states(self, log: InsertionLog):
         """Filter the log; returns (states ndarray(T, 11), tip pos std ndarray(T, 2), d2 ndarray(T))."""
-        import time
-
         ds, dd, dt, z, valid, x0 = self.inputs(log)
         T = len(log)
         xs = np.empty((T, sm.N_STATES))
         stds = np.empty((T, 2))
         d2s = np.empty(T)
-        t0 = time.perf_counter()
-        L = log.lengths
-        lead_a = np.ascontiguousarray(L[:, 0] >= L[:, 1])
-        tau = np.minimum(follow_lag(L.min(axis=1), L), 60.0)
+        lead_a, tau = coupling_lags(log.lengths)
         _run(x0, self.initial_covariance(log), self.Q, self.R, ds, dd, dt, z, valid, self.eps, self.offsets,
              self.gate, lead_a, tau, self.r_c, xs, stds, d2s)
-        self.steps_per_s = T / max(time.perf_counter() - t0, 1e-12)
         return xs, stds, d2s
 
     def run(self, log: InsertionLog) -> PoseTrack:
         xs, stds, d2s = self.run_states(log)
-        return states_to_track(log.t, xs, self.eps, self.params.insertion_frame, stds,
-                               extras={"k1_per_mm2": xs[:, sm.IK1], "nis": d2s})
+        return sm.states_to_track(log.t, xs, self.eps, self.params.insertion_frame, stds,
+                                  extras={"k1_per_mm2": xs[:, sm.IK1], "nis": d2s})
 
 
-def states_to_track(t, xs, eps, insertion_frame, stds=None, extras=None) -> PoseTrack:
-    """Tip poses (tracker frame) of the state sequence ``xs`` ndarray(T, 11)."""
-    M = np.asarray(insertion_frame, dtype=float)
-    Rm, tm = M[:3, :3], M[:3, 3]
-    T = xs.shape[0]
-    pos, rot = sm.tip_poses_batch(np.ascontiguousarray(xs, dtype=float), eps)
-    pos_tr = np.einsum("ji,tnj->tni", Rm, pos - tm)
-    rot_tr = np.einsum("ji,tnjk->tnik", Rm, rot)
-    quat = Rotation.from_matrix(rot_tr.reshape(-1, 3, 3)).as_quat(scalar_first=True).reshape(T, 2, 4)
-    quat *= np.where(quat[..., :1] < 0, -1.0, 1.0)
-    roll = np.rad2deg(xs[:, [sm.IPHI_A, sm.IPHI_B]])
-    return PoseTrack(t=np.asarray(t, dtype=float), position=pos_tr, quaternion=quat, roll_deg=roll,
-                     pos_std_mm=stds, extras=dict(extras or {}))
+def make_monitored_ekf(params: EstimationParams, seed: int = 0) -> MonitoredFilter:
+    """``needlenav estimate --filter ekf`` for "spbn": :class:`SpbnEKF` on the sensor positions
+    with frozen-sample removal and the confidence columns (``seed`` unused: deterministic)."""
+    return MonitoredFilter(SpbnEKF(params), gate=params.gate)
 
 
 def run_reference(params: EstimationParams, log: InsertionLog) -> np.ndarray:

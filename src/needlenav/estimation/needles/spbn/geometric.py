@@ -30,15 +30,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ...data import EstimationParams, InsertionLog, PoseTrack
+from ....geometry.frames import apply_transform, rotate_frames_inverse
+from ....geometry.rotations import rot_x, rotation_to_quaternion
+from ...data import EstimationParams, GeometricResult, InsertionLog, PoseTrack
+from ...metrics import EULER_SEQ
 
 WINDOW_MM = 12.5
-
-
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
 
 def geometric_frames(points, valid, other_points, other_valid, depth, window_mm=WINDOW_MM,
                      plane_tol_mm=1.0):
@@ -80,12 +77,10 @@ def geometric_frames(points, valid, other_points, other_valid, depth, window_mm=
 
 
 def run_geometric_spbn(log: InsertionLog, params: EstimationParams, window_mm: float = WINDOW_MM):
-    """The geometric baseline on a 2-segment log; returns models.GeometricResult."""
-    from ...data import GeometricResult
-
+    """The geometric baseline on a 2-segment log; returns a :class:`GeometricResult`."""
     M = np.asarray(params.insertion_frame, dtype=float)
     Rm, tm = M[:3, :3], M[:3, 3]
-    pts = np.einsum("ij,tnj->tni", Rm, np.nan_to_num(log.sensors)) + tm
+    pts = apply_transform(M, np.nan_to_num(log.sensors))
     depth = log.lengths.min(axis=1)
     offsets = np.asarray(params.sensor_offsets_mm, dtype=float)
     T = len(log)
@@ -98,16 +93,14 @@ def run_geometric_spbn(log: InsertionLog, params: EstimationParams, window_mm: f
         Rs, ok = geometric_frames(pts[:, i], log.valid[:, i], pts[:, o], log.valid[:, o], depth, window_mm)
         rel = offsets[o] - offsets[i]
         alpha = np.arctan2(rel[2], rel[1])
-        Rtip = Rs[ok] @ _rx(-alpha)
+        Rtip = Rs[ok] @ rot_x(-alpha)
         ptip = pts[ok, i] - np.einsum("tij,j->ti", Rtip, offsets[i])
-        pos[ok, i] = (ptip - tm) @ Rm  # Rm^T (p - t), row-wise
-        Rtr = np.einsum("ji,tjk->tik", Rm, Rtip)
+        # Rm^T (p - t) row-wise, as a matrix product (frames.apply_inverse_transform's einsum
+        # rounds differently; this baseline's numbers are kept as they were)
+        pos[ok, i] = (ptip - tm) @ Rm
         if ok.any():
-            rot_tr = Rotation.from_matrix(Rtr)
-            q = rot_tr.as_quat(scalar_first=True)
-            q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-            quat[ok, i] = q
-            roll[ok, i] = Rotation.from_matrix(Rtip).as_euler("XZY", degrees=True)[:, 0]
+            quat[ok, i] = rotation_to_quaternion(rotate_frames_inverse(M, Rtip))
+            roll[ok, i] = Rotation.from_matrix(Rtip).as_euler(EULER_SEQ, degrees=True)[:, 0]
         defined[:, i] = ok
     track = PoseTrack(t=log.t.copy(), position=pos, quaternion=quat, roll_deg=roll, pos_std_mm=None,
                       extras={"1_defined": defined[:, 0].astype(float), "2_defined": defined[:, 1].astype(float)})

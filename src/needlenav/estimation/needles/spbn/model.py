@@ -46,7 +46,9 @@ h(x) = [m_A, m_B] ndarray(6).
 
 All kernels are numba ``@njit`` (a compiled fast path used by the filter loop) and are
 equally callable from Python; the Jacobians are analytic (derived in the code comments
-and checked against finite differences in tests/test_spbn_model.py).
+and checked against finite differences in tests/test_spbn_model.py). :func:`states_to_track`
+turns a state sequence into the tip poses of a :class:`PoseTrack` (the filters' output and
+the simulator's truth).
 """
 
 from __future__ import annotations
@@ -55,6 +57,10 @@ import math
 
 import numpy as np
 from numba import njit
+
+from ....geometry.frames import apply_inverse_transform, rotate_frames_inverse
+from ....geometry.rotations import rotation_to_quaternion
+from ...data import PoseTrack
 
 N_STATES = 11
 N_MEAS = 6
@@ -260,3 +266,14 @@ def tip_position_jacobian(x, eps):
     """d(tip positions)/dx ndarray(6, 11): h with zero sensor offsets (for pos_std_mm)."""
     _, H = measurement_and_jacobian(x, eps, np.zeros((2, 3)))
     return H
+
+
+def states_to_track(t, xs, eps, insertion_frame, stds=None, extras=None) -> PoseTrack:
+    """Tip poses (tracker frame) of the state sequence ``xs`` ndarray(T, 11) (insertion frame)."""
+    M = np.asarray(insertion_frame, dtype=float)
+    pos, rot = tip_poses_batch(np.ascontiguousarray(xs, dtype=float), eps)
+    pos_tr = apply_inverse_transform(M, pos)
+    quat = rotation_to_quaternion(rotate_frames_inverse(M, rot))
+    roll = np.rad2deg(xs[:, [IPHI_A, IPHI_B]])
+    return PoseTrack(t=np.asarray(t, dtype=float), position=pos_tr, quaternion=quat, roll_deg=roll,
+                     pos_std_mm=stds, extras=dict(extras or {}))

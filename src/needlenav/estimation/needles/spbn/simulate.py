@@ -31,15 +31,15 @@ import math
 import numpy as np
 
 from ....errors import BadInputError
-from ...data import EstimationParams, InsertionLog, PoseTrack
+from ....geometry.frames import apply_inverse_transform
+from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
 from ..torsion import TorsionParams, simulate_torsion
 from . import model as sm
-from .ekf import DEFAULT_QP, states_to_track
+from .defaults import DEFAULT_QP
 
 PROFILES = ("p1", "p2", "p3", "p4")
 K1_NOMINAL = 1.85e-4
 PROFILE_K1 = {"p1": K1_NOMINAL, "p2": 2 * K1_NOMINAL, "p3": 5 * K1_NOMINAL, "p4": K1_NOMINAL}
-SIGMAS_MM = (0.07, 0.14, 0.21, 0.28)
 DEFAULT_OFFSETS_MM = np.array([[-1.0, 0.6, 0.0], [-1.0, -0.6, 0.0]])
 DEFAULT_RADIUS_MM = 1.25
 
@@ -91,15 +91,13 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
                   torsion: TorsionParams = TorsionParams(), rate_hz: float = 10.0,
                   length_mm: float = 110.0, v1_mm_s: float = 1.0, substeps: int = 10,
                   insertion_frame=None, drop_fraction: float = 0.0, k1: float | None = None):
-    """One simulated insertion; returns a :class:`needlenav.estimation.registry.Simulation`.
+    """One simulated insertion; returns a :class:`needlenav.estimation.data.Simulation`.
 
     ``insertion_frame`` ndarray(4, 4) M (tracker -> insertion; default identity): the log
     and the truth are written in the tracker frame p_tr = M^-1 p_ins. ``drop_fraction``
     removes that share of sensor samples at random (missing cells). ``k1`` overrides the
     profile's steering coefficient.
     """
-    from ...data import Simulation
-
     if profile not in PROFILES:
         raise BadInputError(f"--profile: unknown spbn profile {profile!r} (known: {', '.join(PROFILES)})")
     if not (sigma_mm >= 0 and math.isfinite(sigma_mm)):
@@ -126,15 +124,14 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
     meas = np.array([sm.measurement(xs[k], eps, offsets) for k in range(n)]).reshape(n, 2, 3)
     meas = meas + rng.normal(0.0, sigma_mm, size=meas.shape)
     M = np.eye(4) if insertion_frame is None else np.asarray(insertion_frame, dtype=float)
-    Rm, tm = M[:3, :3], M[:3, 3]
-    sensors = np.einsum("ji,tnj->tni", Rm, meas - tm)
+    sensors = apply_inverse_transform(M, meas)
     valid = np.ones((n, 2), dtype=bool)
     if drop_fraction > 0:
         valid = rng.random((n, 2)) >= drop_fraction
         valid[0, ~valid.any(axis=0)] = True  # never drop a whole sensor (that is bad input)
         sensors[~valid] = np.nan
     log = InsertionLog(t=t, lengths=lengths, sensors=sensors, valid=valid, source=f"simulated spbn {profile}")
-    truth: PoseTrack = states_to_track(t, xs, eps, M)
+    truth: PoseTrack = sm.states_to_track(t, xs, eps, M)
     qm = max(sigma_mm ** 2, 1e-4)
     params = EstimationParams(
         model="spbn", radius_mm=radius_mm, k=k1, sensor_offsets_mm=offsets, insertion_frame=M,

@@ -1,4 +1,5 @@
-"""Why the four-segment EKF's roll converges slowly: which measurements carry roll, and when.
+"""Study: why the four-segment EKF's roll converges slowly — which measurements carry roll,
+and when — and what each part of the fix in :mod:`needlenav.estimation.needles.pbn4.ekf` buys.
 
 Roll enters the measurement (4.39) only through ``R_x(phi_i)``, so
 
@@ -19,7 +20,7 @@ excursion is indistinguishable from a sideways shift of the needle; only the lum
 (0.6 mm) is left — that is the thesis's slow convergence. :func:`fix_ablation` runs the
 filter with the parts of the fix switched on one by one.
 
-Run ``python -m needlenav.estimation.needles.pbn4.observability`` for the tables in
+Run ``python -m needlenav.bench.estimation.observability`` for the tables in
 docs/estimation_pbn4.md.
 """
 
@@ -30,7 +31,10 @@ import math
 
 import numpy as np
 
-from . import model as pm
+from ...estimation import metrics
+from ...estimation.needles.pbn4 import model as pm
+from ...estimation.needles.pbn4.ekf import Pbn4EKF
+from ...estimation.needles.pbn4.simulate import simulate, simulate_pbn4
 
 POSE = [pm.IY, pm.IZ, pm.ITH, pm.IPS]
 ROLLS = list(range(pm.IPHI, pm.IPHI + 4))
@@ -76,8 +80,6 @@ def roll_information(states: np.ndarray, needle: pm.Pbn4Needle, sigma: float) ->
 
 def information_table(profile: str = "planar-c", sigma: float = 0.14, depths=(0, 10, 30, 60, 100)) -> list[dict]:
     """Rows of :func:`roll_information` on the true states of a simulated insertion."""
-    from .simulate import simulate_pbn4
-
     sim = simulate_pbn4(profile, sigma, 0)
     info = roll_information(sim.truth.states, sim.needle, sigma)
     depth = sim.truth.lengths.min(axis=1)
@@ -106,10 +108,6 @@ ABLATION = (
 def fix_ablation(profiles=("planar-c", "planar-s", "helix", "helix-tight", "paired"), sigma: float = 0.14,
                  seeds=(0, 1), initial_roll_deg: float = 30.0) -> list[dict]:
     """Roll p95 (after 10 mm) and convergence length per configuration of :data:`ABLATION`."""
-    from ... import metrics
-    from .ekf import Pbn4EKF
-    from .simulate import simulate
-
     out = []
     for name, cfg in ABLATION:
         p95, conv, et = [], [], []

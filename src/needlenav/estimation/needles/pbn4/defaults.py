@@ -1,0 +1,49 @@
+"""Defaults of the four-segment needle's filters, shared with its simulator (which writes
+``Qp`` into the ``params.toml`` it makes) — the reasons are in :mod:`.ekf`'s docstring.
+
+State order as :mod:`.model` (4.33): x, y, z, theta, psi, phi_1..4, delta_V, delta_H,
+delta_t1..4, then (when on) the common torsion rate omega.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .model import IDV
+
+#: process variances (mm^2, rad^2) per 0.1 mm of insertion (ADVANCE_REF_MM; one sample of the
+#: thesis's protocol), set from the physics (module docstring of :mod:`.ekf`):
+#: x, y, z: 0.1 um — the Euler step's error kappa dl^2 / 2 is ~2e-5 mm per 0.1 mm;
+#: theta, psi: 3e-5 rad — a 10 % error of k at kappa = 3e-3 /mm over 0.1 mm;
+#: phi: 0.1 deg — about twice the largest torsion change per 0.1 mm that (4.41) allows
+#: (0.055 deg); delta_V/H: encoder 0.01 mm; delta_t: 0.03 mm of unmodelled compression.
+_PHI_STEP = math.radians(0.1)
+DEFAULT_QP = np.array([1e-8, 1e-8, 1e-8, 1e-9, 1e-9,
+                       _PHI_STEP ** 2, _PHI_STEP ** 2, _PHI_STEP ** 2, _PHI_STEP ** 2,
+                       1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3])
+#: sensor noise variance per axis, mm^2 (``[filter] Qm_mm2``)
+DEFAULT_QM_MM2 = 0.08
+#: initial covariance: the contract fixes the rear tip's pose at the first row (tight);
+#: torsion unknown (45 deg); offsets from the encoders.
+DEFAULT_P0 = np.array([1e-6, 1e-6, 1e-6, 1e-8, 1e-8,
+                       math.radians(45.0) ** 2, math.radians(45.0) ** 2,
+                       math.radians(45.0) ** 2, math.radians(45.0) ** 2,
+                       1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3])
+#: spread of the four initial rolls around their common value (common-mode prior)
+DIFFERENTIAL_ROLL_STD = math.radians(3.0)
+#: share of the torsion random walk common to the four segments (follow-the-leader)
+COMMON_FRACTION = 0.9
+#: the Qp variances of the pose, torsion and rate states are per this much of the rear's
+#: advance (one sample of the thesis's protocol, 1 mm/s at 10 Hz) and scale with it, so
+#: another sample rate or speed gets the same noise per mm of insertion; the offsets'
+#: variances (reset from the encoders every row) are per row.
+ADVANCE_REF_MM = 0.1
+SCALED_STATES = tuple(range(IDV))             # x, y, z, theta, psi, phi_1..4 (+ omega)
+
+#: common torsion-rate state omega (rad per mm of depth): (4.41) caps |omega| at
+#: 0.55 deg/mm; its random walk can cover that whole range within one insertion
+#: (0.55 / sqrt(1000 samples) = 0.018 deg/mm per sample)
+RATE_P0 = math.radians(0.55) ** 2
+RATE_QP = math.radians(0.018) ** 2

@@ -1,0 +1,210 @@
+"""Is this point free? The one validity test of the searches, and the safety margin d_safe.
+
+Definition (CONTRACTS §2): a point q is free for a needle of radius r with margin m(q)
+when it lies in the workspace (inside the grid, and in a brain-mask voxel, nearest voxel)
+and its surface clearance (trilinear clearance - r) is >= m(q). :meth:`Scene.is_free
+<needlenav.scene.scene.Scene.is_free>` is that definition in NumPy/SciPy; verification
+uses the Scene, the searches use this module.
+
+The safety margin (our reading of the thesis's d_safe, which "linearly increases as the
+insertion proceeds")::
+
+    d_safe(q) = min(margin_mm, slope * min(|q - EP|, |q - TP|))     (0 when margin_mm <= 0)
+
+grows linearly with depth from the entry and shrinks again into the target, because the
+target itself need only have surface clearance >= 0. :func:`safety_margin` computes it in
+NumPy; margin_mm = 0 gives the plain contract test.
+
+The searches (RRT* edges, EOP samples, OMPL states) call the test millions of times, so
+it runs compiled (numba): :func:`_lookup` is ``scipy.ndimage.map_coordinates(order=1,
+mode="nearest")`` re-written for one world point — the voxel coordinate is clamped to
+[0, n-1] per axis and the 8 neighbours are blended — with the Volume's inside test (voxel
+coordinate within [-0.5, n-0.5]) and the brain mask's nearest voxel, through one
+world->voxel transform (the obstacle grid's); :func:`_point_free` adds d_safe. Arrays of
+points go through :meth:`FieldLookup.free_points` / ``free_points_margin``, OMPL's one state
+at a time through :meth:`FieldLookup.point_free`. The NumPy reference
+(:meth:`FreeSpace.points_free_reference`, i.e. ``Scene.is_free``) is tested against the
+kernel (tests/test_rrt_star.py); a rounding difference between the two can at worst cost
+a candidate that the verification, which uses the Scene, then rejects — never an unsafe
+output path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numba
+import numpy as np
+
+from .problem import PlanningProblem
+
+
+def safety_margin(points: np.ndarray, entry: np.ndarray, target: np.ndarray, margin_mm: float,
+                  slope: float) -> np.ndarray:
+    """d_safe (mm) at world points ndarray(...,3): ndarray(...); zeros when ``margin_mm`` <= 0."""
+    if margin_mm <= 0:
+        return np.zeros(np.shape(points)[:-1])
+    depth = np.minimum(np.linalg.norm(points - entry, axis=-1), np.linalg.norm(points - target, axis=-1))
+    return np.minimum(margin_mm, slope * depth)
+
+
+@numba.njit(cache=True, inline="always")
+def _lookup(x0, y0, z0, grid, inv, has_mask, mask):
+    """(inside workspace, clearance) at one world point: Volume.contains + nearest mask voxel,
+    and map_coordinates(order=1, mode="nearest") on the clearance grid."""
+    ni, nj, nk = grid.shape
+    x = inv[0, 0] * x0 + inv[0, 1] * y0 + inv[0, 2] * z0 + inv[0, 3]
+    y = inv[1, 0] * x0 + inv[1, 1] * y0 + inv[1, 2] * z0 + inv[1, 3]
+    z = inv[2, 0] * x0 + inv[2, 1] * y0 + inv[2, 2] * z0 + inv[2, 3]
+    ins = (x >= -0.5) and (x <= ni - 0.5) and (y >= -0.5) and (y <= nj - 0.5) and (z >= -0.5) and (z <= nk - 0.5)
+    if ins and has_mask:
+        ii = min(max(int(np.floor(x + 0.5)), 0), ni - 1)
+        jj = min(max(int(np.floor(y + 0.5)), 0), nj - 1)
+        kk = min(max(int(np.floor(z + 0.5)), 0), nk - 1)
+        ins = mask[ii, jj, kk]
+    # trilinear, mode "nearest": clamp the coordinate to the grid
+    x = min(max(x, 0.0), ni - 1.0)
+    y = min(max(y, 0.0), nj - 1.0)
+    z = min(max(z, 0.0), nk - 1.0)
+    i0 = min(int(np.floor(x)), max(ni - 2, 0))
+    j0 = min(int(np.floor(y)), max(nj - 2, 0))
+    k0 = min(int(np.floor(z)), max(nk - 2, 0))
+    fx, fy, fz = x - i0, y - j0, z - k0
+    i1, j1, k1 = min(i0 + 1, ni - 1), min(j0 + 1, nj - 1), min(k0 + 1, nk - 1)
+    v = (grid[i0, j0, k0] * (1 - fx) * (1 - fy) * (1 - fz) + grid[i1, j0, k0] * fx * (1 - fy) * (1 - fz)
+         + grid[i0, j1, k0] * (1 - fx) * fy * (1 - fz) + grid[i0, j0, k1] * (1 - fx) * (1 - fy) * fz
+         + grid[i1, j1, k0] * fx * fy * (1 - fz) + grid[i1, j0, k1] * fx * (1 - fy) * fz
+         + grid[i0, j1, k1] * (1 - fx) * fy * fz + grid[i1, j1, k1] * fx * fy * fz)
+    return ins, v
+
+
+
+@numba.njit(cache=True, inline="always")
+def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask, radius):
+    """One world point free with the d_safe of :func:`safety_margin` (its compiled twin)."""
+    de = np.sqrt((x - entry[0]) ** 2 + (y - entry[1]) ** 2 + (z - entry[2]) ** 2)
+    dt = np.sqrt((x - target[0]) ** 2 + (y - target[1]) ** 2 + (z - target[2]) ** 2)
+    req = min(margin, slope * min(de, dt)) if margin > 0 else 0.0
+    ins, v = _lookup(x, y, z, grid, inv, has_mask, mask)
+    return ins and (v - radius >= req)
+
+
+
+@numba.njit(cache=True)
+def _free_points(pts, required, grid, inv, has_mask, mask, radius, out):
+    """out[i] = point i inside the workspace with surface clearance >= required[i]."""
+    for i in range(pts.shape[0]):
+        ins, v = _lookup(pts[i, 0], pts[i, 1], pts[i, 2], grid, inv, has_mask, mask)
+        out[i] = ins and (v - radius >= required[i])
+
+
+@numba.njit(cache=True)
+def _free_points_margin(pts, entry, target, margin, slope, grid, inv, has_mask, mask, radius, out):
+    """As _free_points with required = d_safe (computed in the kernel)."""
+    for i in range(pts.shape[0]):
+        out[i] = _point_free(pts[i, 0], pts[i, 1], pts[i, 2], entry, target, margin, slope, grid, inv, has_mask,
+                             mask, radius)
+
+
+_NO_POINT = np.zeros(3)
+
+
+class FieldLookup:
+    """The scene's clearance grid, world->voxel matrix and mask, ready for the compiled test.
+
+    ``transform`` (ndarray(4,4), optional): points are given in a local frame with
+    world = transform @ local (the OMPL Vana planner plans in the entry->target frame).
+    The EOP's compiled curve evaluation (:mod:`needlenav.planning.kernels`) reads the same
+    arrays.
+    """
+
+    def __init__(self, scene, radius_mm: float, transform: np.ndarray | None = None):
+        inv = np.linalg.inv(scene.obstacles.affine)
+        if transform is not None:
+            inv = inv @ transform
+        self.grid = np.ascontiguousarray(scene.clearance.clearance_grid)
+        self.inv = np.ascontiguousarray(inv)
+        self.has_mask = scene.brain is not None
+        self.mask = (np.ascontiguousarray(np.asarray(scene.brain.data, dtype=np.bool_)) if self.has_mask
+                     else np.zeros((1, 1, 1), dtype=np.bool_))
+        self.radius = float(radius_mm)
+
+    def free_points(self, points: np.ndarray, required: np.ndarray) -> np.ndarray:
+        """bool ndarray(...): inside the workspace and surface clearance >= required."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        req = np.ascontiguousarray(np.broadcast_to(np.asarray(required, dtype=np.float64),
+                                                   np.shape(points)[:-1]).reshape(-1))
+        out = np.empty(len(pts), dtype=np.bool_)
+        _free_points(pts, req, self.grid, self.inv, self.has_mask, self.mask, self.radius, out)
+        return out.reshape(np.shape(points)[:-1])
+
+    def free_points_margin(self, points: np.ndarray, entry, target, margin: float, slope: float) -> np.ndarray:
+        """bool ndarray(...): free with the d_safe ramp computed in the kernel."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        out = np.empty(len(pts), dtype=np.bool_)
+        _free_points_margin(pts, np.asarray(entry, dtype=np.float64), np.asarray(target, dtype=np.float64),
+                            float(margin), float(slope), self.grid, self.inv, self.has_mask, self.mask,
+                            self.radius, out)
+        return out.reshape(np.shape(points)[:-1])
+
+    def point_free(self, x: float, y: float, z: float, entry=None, target=None, margin: float = 0.0,
+                   slope: float = 0.0) -> bool:
+        """One point (a Python bool, for OMPL's validity callback); d_safe as in free_points_margin."""
+        e = _NO_POINT if entry is None else np.asarray(entry, dtype=np.float64)
+        t = _NO_POINT if target is None else np.asarray(target, dtype=np.float64)
+        return bool(_point_free(float(x), float(y), float(z), e, t, float(margin), float(slope), self.grid,
+                                self.inv, self.has_mask, self.mask, self.radius))
+
+
+@dataclass(frozen=True, eq=False)
+class FreeSpace:
+    """Which points and straight edges the needle may occupy in one problem.
+
+    A point q is free when it lies in the workspace and its surface clearance is at least
+    d_safe(q) (:func:`safety_margin` with ``margin_mm`` and ``slope``, from the problem's
+    entry and target). margin_mm = 0 gives the plain contract test (surface clearance >= 0).
+    """
+
+    problem: PlanningProblem
+    margin_mm: float = 0.0
+    slope: float = 0.2
+
+    def required(self, points: np.ndarray) -> np.ndarray:
+        """d_safe ndarray(...) at world points ndarray(...,3)."""
+        p = self.problem
+        return safety_margin(points, p.entry, p.target, self.margin_mm, self.slope)
+
+    @cached_property
+    def lookup(self) -> FieldLookup:
+        """The compiled field lookup of the problem's scene and needle."""
+        return FieldLookup(self.problem.scene, self.problem.needle.radius_mm)
+
+    def points_free(self, points: np.ndarray, required: np.ndarray | None = None) -> np.ndarray:
+        """bool ndarray(...) for world points ndarray(...,3) (``required``: precomputed d_safe)."""
+        if required is None:
+            p = self.problem
+            return self.lookup.free_points_margin(points, p.entry, p.target, self.margin_mm, self.slope)
+        return self.lookup.free_points(points, required)
+
+    def points_free_reference(self, points: np.ndarray, required: np.ndarray | None = None) -> np.ndarray:
+        """The same test in NumPy/SciPy (``Scene.is_free``): the reference of the compiled one."""
+        need = self.required(points) if required is None else required
+        return self.problem.scene.is_free(points, self.problem.needle.radius_mm, need)
+
+    def point_free(self, x: float, y: float, z: float) -> bool:
+        """One point, as a Python bool (OMPL's state validity callback)."""
+        p = self.problem
+        return self.lookup.point_free(x, y, z, p.entry, p.target, self.margin_mm, self.slope)
+
+    def edges_free(self, starts: np.ndarray, ends: np.ndarray, step_mm: float) -> np.ndarray:
+        """bool ndarray(E): is each straight edge starts[e] -> ends[e] free (sampled <= step apart)."""
+        starts = np.atleast_2d(starts)
+        ends = np.atleast_2d(ends)
+        if len(starts) == 0:
+            return np.zeros(0, dtype=bool)
+        longest = float(np.max(np.linalg.norm(ends - starts, axis=1)))
+        count = max(2, int(np.ceil(longest / step_mm)) + 1)
+        t = np.linspace(0.0, 1.0, count)
+        pts = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]
+        return self.points_free(pts).all(axis=1)
