@@ -1,5 +1,7 @@
 """The command line's own behaviour: version, help, one-line errors, negative values."""
 
+import sys
+
 import pytest
 
 from needlenav.cli import _join_negative_values, main
@@ -33,3 +35,14 @@ def test_a_negative_seed_is_bad_input_for_every_command(argv, tmp_path, monkeypa
     assert main(argv) == 2
     assert "--seed must be >= 0, got -1" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_dask_backend_without_dask_says_what_to_install_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "dask", None)  # import dask -> ImportError, as without the extra
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    out = tmp_path / "bench"
+    code = main(["bench", "planning", "--out", str(out), "--quick", "--backend", "dask"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert 'pip install "needlenav[dask]"' in err
+    assert not out.exists()

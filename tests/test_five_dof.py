@@ -60,8 +60,8 @@ def test_simulated_directions_are_unit_noisy_and_missing_with_the_position():
 
     sim = simulate_spbn("p1", 0.07, 1, length_mm=20.0, drop_fraction=0.1)
     exact = fd.add_directions(sim.log, sim.truth, 0.0, 0)
-    np.testing.assert_allclose(exact.directions[sim.log.valid], fd.directions_from_track(sim.truth.quaternion)[sim.log.valid],
-                               atol=1e-12)
+    v = sim.log.valid
+    np.testing.assert_allclose(exact.directions[v], fd.directions_from_track(sim.truth.quaternion)[v], atol=1e-12)
     noisy = fd.add_directions(sim.log, sim.truth, 0.5, 0).directions
     assert np.all(np.isnan(noisy[~sim.log.valid]))
     v = noisy[sim.log.valid]

@@ -227,7 +227,7 @@ def test_params_reader_returns_params_or_a_clean_error(folder, text):
         assert params.model in ("spbn", "pbn4") and params.radius_mm > 0
         assert params.sensor_offsets_mm.shape == (params.n_segments, 3)
         # the filter checks the per-state lengths it alone knows; again a value or a clean error
-        made = _clean(make_filter, params, "ekf", 0)
+        _clean(make_filter, params, "ekf", 0)
 
 
 # ---------------------------------------------------------------- JSON: labels, plan.json

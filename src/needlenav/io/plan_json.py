@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from ..geometry.nurbs import NurbsCurve
-from ..planning.metrics import METRIC_KEYS
+from ..planning.plan import METRIC_KEYS
 from ..planning.plan import Candidate, Failure, Plan
 from .atomic import write_text
 

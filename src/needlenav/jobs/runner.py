@@ -66,16 +66,28 @@ class WorkerDiedError(NeedlenavError):
         super().__init__(message)
 
 
+def check_backend(backend: str, scheduler: str | None = None) -> None:
+    """BadInputError unless ``backend`` is known, ``scheduler`` goes with it and its optional
+    dependency is installed — so a caller can refuse before it writes anything."""
+    if backend not in BACKENDS:
+        raise BadInputError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if scheduler is not None and backend != "dask":
+        raise BadInputError(f"a scheduler address is only used with backend 'dask', not {backend!r}")
+    if backend == "dask":
+        try:
+            import dask.distributed  # noqa: F401  (optional: imported only to see whether it is there)
+        except ImportError as exc:
+            raise BadInputError(f"backend 'dask' needs the optional dependency dask[distributed] ({exc}): "
+                                'pip install "needlenav[dask]"') from None
+
+
 def run_jobs(fn: Callable, jobs: Iterable, backend: str = "serial", workers: int | None = None,
              scheduler: str | None = None, *, initializer: Callable | None = None, initargs: tuple = (),
              start_method: str = "spawn") -> Iterator[tuple[object, object]]:
     """Yield ``(job, fn(job))`` for every job, as they complete."""
     jobs = list(jobs)
     workers = workers or default_workers()
-    if backend not in BACKENDS:
-        raise BadInputError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    if scheduler is not None and backend != "dask":
-        raise BadInputError("--scheduler is only used with --backend dask")
+    check_backend(backend, scheduler)
     if initializer is not None and backend == "dask":
         raise ValueError("an initializer is supported by the serial and process backends only")
     if not jobs:
@@ -144,10 +156,7 @@ def _worker_died(pool, futures, started, jobs) -> WorkerDiedError:
 
 
 def _dask(fn, jobs, workers, scheduler):
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError as exc:
-        raise BadInputError(f"--backend dask needs the optional dependency dask[distributed]: {exc}") from None
+    from dask.distributed import Client, LocalCluster, as_completed  # checked by check_backend
     cluster = None
     try:
         if scheduler:

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import polyline
+from .plan import METRIC_KEYS
 from .problem import PlanningProblem
 from .verify import path_curvature
-
-METRIC_KEYS = ("length_mm", "normalized_length_pct", "d_min_mm", "d_mean_mm", "k_max_per_mm", "cost")
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ Steps (thesis Fig. 3.1):
    points within the radius, farthest-point decimation; its rng is ``seed``);
 3. one child seed per entry point, ``SeedSequence(seed).spawn(N)[i]``, so entry point i
    gets the same random stream whatever the number of workers;
-4. the planner chosen by name (:func:`needlenav.planning.problem.get_planner`) plans each
+4. the planner chosen by name (:func:`needlenav.planning.registry.get_planner`) plans each
    entry point, in ``workers`` processes (``workers=1`` runs in this process); the scene
    goes to each worker once (pool initialiser), not once per task;
 5. every returned path is verified again and measured (:func:`.evaluate.evaluate`:

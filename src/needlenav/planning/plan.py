@@ -12,11 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: the metrics of every candidate (CONTRACTS §3), computed by :mod:`needlenav.planning.metrics`
+METRIC_KEYS = ("length_mm", "normalized_length_pct", "d_min_mm", "d_mean_mm", "k_max_per_mm", "cost")
+
 
 @dataclass(frozen=True, eq=False)
 class Candidate:
     """The verified best path of one entry point; ``metrics`` has the keys of
-    :data:`needlenav.planning.metrics.METRIC_KEYS`."""
+    :data:`METRIC_KEYS`."""
 
     entry_index: int
     entry: np.ndarray  # ndarray(3)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ...errors import BadInputError
 from ...io.atomic import write_json, write_text
-from ...jobs.runner import run_jobs
+from ...jobs.runner import check_backend, run_jobs
 from ...scene.mni import mni_queries
 from ..runlog import RunLog, check_settings, claim_settings
 from .jobs import BenchConfig, available_methods, load_bench_scene, make_jobs, run_job
@@ -42,6 +42,7 @@ def run_planning_bench(out_dir, quick: bool = False, backend: str = "process", s
     ``overrides``: BenchConfig fields (``queries``, ``max_entries``, ``ompl_budget_s``,
     ``methods``, ``scene``, ``query_list``, ``seed``, ``ksv_repetitions``) for tests and studies.
     """
+    check_backend(backend, scheduler)
     config = BenchConfig.make(quick, **overrides)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

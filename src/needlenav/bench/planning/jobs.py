@@ -28,7 +28,7 @@ import numpy as np
 
 from ...planning.evaluate import evaluate
 from ...planning.problem import NeedleSpec, PlanningProblem
-from ...planning.registry import get_planner
+from ...planning.registry import get_planner, missing_dependency
 from ...planning.rrt_star import RRTStarParams
 from ...scene.entry import entry_points
 from ...scene.loading import load_scene
@@ -114,13 +114,8 @@ def _jsonable(obj):
 
 
 def available_methods(methods) -> list[str]:
-    """``methods`` without the OMPL ones when OMPL is not installed."""
-    try:
-        import ompl  # noqa: F401  (optional: imported only to see whether it is there)
-
-        return list(methods)
-    except ImportError:
-        return [m for m in methods if m not in OMPL_METHODS]
+    """``methods`` without those whose optional dependency (OMPL) is not installed."""
+    return [m for m in methods if missing_dependency(m) is None]
 
 
 def make_jobs(config: BenchConfig, scene, queries: list[dict]) -> tuple[list[dict], dict]:

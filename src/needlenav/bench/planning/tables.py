@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ...planning.metrics import METRIC_KEYS
+from ...planning.plan import METRIC_KEYS
 from .. import stats
 from .jobs import OMPL_METHODS
 

@@ -278,8 +278,8 @@ class PosePF(_PoseFilterBase):
         self.ess_fraction = float(ess_fraction)
         Q = self.adapter.Q
         # a constant diagonal Q: one multiply per state instead of a matrix product
-        self.Q_diag = (np.sqrt(np.diag(Q)) if self.adapter.constant_q and np.count_nonzero(Q - np.diag(np.diag(Q))) == 0
-                       else None)
+        diagonal = np.count_nonzero(Q - np.diag(np.diag(Q))) == 0
+        self.Q_diag = np.sqrt(np.diag(Q)) if self.adapter.constant_q and diagonal else None
         self._Z = None
         self.h = kernel_bandwidth(self.N, self.adapter.n)
         self.resamples = 0

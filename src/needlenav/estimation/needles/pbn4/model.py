@@ -103,9 +103,6 @@ IPHI = 5          # 5..8
 IDV, IDH = 9, 10
 IDT = 11          # 11..14
 
-STATE_NAMES = ("x", "y", "z", "theta", "psi", "phi1", "phi2", "phi3", "phi4",
-               "delta_V", "delta_H", "delta_t1", "delta_t2", "delta_t3", "delta_t4")
-
 #: which steering angle corrects segment i's offset: 0 = theta (vertical pair 1, 3), 1 = psi (2, 4)
 SEG_PAIR = np.array([0, 1, 0, 1], dtype=np.int64)
 #: +1 for the segment whose lead makes delta_V / delta_H positive (1, 2), -1 for 3, 4

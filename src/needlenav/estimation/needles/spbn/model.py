@@ -66,8 +66,6 @@ N_STATES = 11
 N_MEAS = 6
 IX, IY, IPSI, IDELTA, IK1 = 0, 1, 2, 3, 4
 IPHI_A, IPHI_B = 5, 8
-STATE_NAMES = ("x", "y", "psi", "delta", "k1", "phi_A", "dphi_A", "ddphi_A",
-               "phi_B", "dphi_B", "ddphi_B")  # dphi, ddphi per mm of rear insertion
 
 
 def epsilon(radius_mm: float) -> float:
