@@ -83,7 +83,7 @@ def test_unknown_filter_is_bad_input(tmp_path, capsys, name):
     assert not out.exists()
 
 
-def test_known_filter_without_an_implementation_is_not_available_yet(tmp_path, capsys, monkeypatch):
+def test_known_filter_without_an_implementation_for_the_model_is_bad_input(tmp_path, capsys, monkeypatch):
     import dataclasses
     from types import MappingProxyType
 
@@ -96,7 +96,7 @@ def test_known_filter_without_an_implementation_is_not_available_yet(tmp_path, c
     monkeypatch.setattr(registry, "MODELS", MappingProxyType({**registry.MODELS, "spbn": lacking}))
     assert main(["estimate", "--params", str(sim / "params.toml"), "--log", str(sim / "log.csv"),
                  "--filter", "pf", "--out", str(out)]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert "is not available for model 'spbn'" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from ..errors import BadInputError
 from ._common import parse_integer
 
 
@@ -27,12 +28,14 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..estimation.registry import get_model, make_filter
+    from ..estimation.registry import FILTER_NAMES, get_model, make_filter
     from ..io.estimate_csv import write_track
     from ..io.insertion_log import read_insertion_log
     from ..io.params import read_params
 
     seed = parse_integer(args.seed, "--seed", minimum=0)
+    if args.filter not in FILTER_NAMES:
+        raise BadInputError(f"--filter: unknown filter {args.filter!r} (known: {', '.join(FILTER_NAMES)})")
     params = read_params(args.params)
     model = get_model(params.model)
     filt = make_filter(params, args.filter, seed)

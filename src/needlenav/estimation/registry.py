@@ -23,7 +23,7 @@ scipy.
 
 ``make_filter(params, name, seed)`` and ``get_model(name)`` raise ``BadInputError`` for
 unknown names; a filter name that another model has but ``params.model`` lacks is bad
-input "not available yet".
+input ("not available for model …").
 """
 
 from __future__ import annotations
@@ -123,9 +123,9 @@ def get_model(name: str) -> ModelEntry:
 def make_filter(params: EstimationParams, name: str = "ekf", seed: int = 0) -> PoseFilter:
     """The filter ``name`` for ``params.model``; BadInputError if unknown or not available."""
     if name not in FILTER_NAMES:
-        raise BadInputError(f"--filter: unknown filter {name!r} (known: {', '.join(FILTER_NAMES)})")
+        raise BadInputError(f"unknown filter {name!r} (known: {', '.join(FILTER_NAMES)})")
     filters = get_model(params.model).filters
     if name not in filters:
-        raise BadInputError(f"--filter {name}: not available yet for model {params.model!r} "
+        raise BadInputError(f"filter {name!r} is not available for model {params.model!r} "
                             f"(available: {', '.join(filters) or 'none'})")
     return filters[name](params, seed)

@@ -105,6 +105,12 @@ class _PoseFilterBase:
         self.p_false = float(p_false)
         self.use_directions = bool(use_directions)
 
+    def _init(self, prep):
+        """Start from the adapter's x0, P0 (the Gaussian filters; the PF draws its cloud)."""
+        self.x = prep.x0.copy()
+        self.P = prep.P0.copy()
+        self.angle_rows = np.zeros(prep.z.shape[1], dtype=np.bool_)
+
     def _threshold(self, dof: int) -> float:
         if self.params.gate > 0:
             return float(self.params.gate)
@@ -161,11 +167,6 @@ class GatedEKF(_PoseFilterBase):
     """The models' EKF (same f, F, h, H, Q, R) with sequential per-sensor gated Joseph
     updates (``kalman.update_step``), re-acquisition and the 5-DoF directions."""
 
-    def _init(self, prep):
-        self.x = prep.x0.copy()
-        self.P = prep.P0.copy()
-        self.angle_rows = np.zeros(prep.z.shape[1], dtype=np.bool_)
-
     def _predict(self, k):
         ad = self.adapter
         F = ad.F(self.x, k)
@@ -216,11 +217,6 @@ class PoseUKF(_PoseFilterBase):
         X, rep = sigma_points(self.x, self.P, self.w.c, self.adapter.angle_states)
         self.repairs += int(rep)
         return X
-
-    def _init(self, prep):
-        self.x = prep.x0.copy()
-        self.P = prep.P0.copy()
-        self.angle_rows = np.zeros(prep.z.shape[1], dtype=np.bool_)
 
     def _predict(self, k):
         ad = self.adapter

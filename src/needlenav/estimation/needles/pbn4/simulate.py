@@ -285,7 +285,7 @@ def simulate_pbn4(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0
     if profile not in PROFILES:
         raise BadInputError(f"unknown pbn4 profile {profile!r} (known: {', '.join(PROFILES)})")
     if not (sigma_mm >= 0 and math.isfinite(sigma_mm)):
-        raise BadInputError(f"--sigma must be a finite number >= 0, got {sigma_mm!r}")
+        raise BadInputError(f"sigma_mm must be a finite number >= 0, got {sigma_mm!r}")
     prof = PROFILES[profile]
     rng = np.random.default_rng(seed)
     n = int(round(length_mm / speed_mm_s * rate_hz)) + 1

@@ -56,7 +56,7 @@ def offset_profile(name: str, t: np.ndarray) -> np.ndarray:
     if name == "p2":
         return 10.0 * np.sin(2.0 * np.pi * t / 80.0)
     if name not in _PIECEWISE:
-        raise BadInputError(f"--profile: unknown spbn profile {name!r} (known: {', '.join(PROFILES)})")
+        raise BadInputError(f"unknown spbn profile {name!r} (known: {', '.join(PROFILES)})")
     knots = _PIECEWISE[name]
     out = np.zeros_like(t)
     for j, (t0, v) in enumerate(knots):
@@ -99,9 +99,9 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
     profile's steering coefficient.
     """
     if profile not in PROFILES:
-        raise BadInputError(f"--profile: unknown spbn profile {profile!r} (known: {', '.join(PROFILES)})")
+        raise BadInputError(f"unknown spbn profile {profile!r} (known: {', '.join(PROFILES)})")
     if not (sigma_mm >= 0 and math.isfinite(sigma_mm)):
-        raise BadInputError(f"--sigma: must be a finite number >= 0, got {sigma_mm!r}")
+        raise BadInputError(f"sigma_mm must be a finite number >= 0, got {sigma_mm!r}")
     rng = np.random.default_rng(seed)
     k1 = PROFILE_K1[profile] if k1 is None else float(k1)
     offsets = np.asarray(sensor_offsets_mm, dtype=float)
