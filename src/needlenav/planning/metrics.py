@@ -33,7 +33,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import polyline
-from .plan import METRIC_KEYS
 from .problem import PlanningProblem
 from .verify import path_curvature
 

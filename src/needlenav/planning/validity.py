@@ -79,7 +79,6 @@ def _lookup(x0, y0, z0, grid, inv, has_mask, mask):
     return ins, v
 
 
-
 @numba.njit(cache=True, inline="always")
 def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask, radius):
     """One world point free with the d_safe of :func:`safety_margin` (its compiled twin)."""
@@ -88,7 +87,6 @@ def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask
     req = min(margin, slope * min(de, dt)) if margin > 0 else 0.0
     ins, v = _lookup(x, y, z, grid, inv, has_mask, mask)
     return ins and (v - radius >= req)
-
 
 
 @numba.njit(cache=True)

@@ -64,7 +64,6 @@ def write_figure(path: Path, records, methods) -> None:
     plt.close(fig)
 
 
-
 # ---------------------------------------------------------------- report.md
 
 

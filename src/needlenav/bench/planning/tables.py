@@ -214,7 +214,6 @@ def _first_feasible(records, methods) -> dict:
     return out
 
 
-
 def json_safe(obj):
     """JSON-safe: NaN/inf -> None."""
     if isinstance(obj, dict):

@@ -79,7 +79,6 @@ class _Attempt:
     label: str
 
 
-
 def arc_raw_paths(problem: PlanningProblem, free: FreeSpace, kmax_fraction: float = 0.95, n_curvatures: int = 8,
                   n_planes: int = 36, keep: int = 3) -> list[tuple[np.ndarray, np.ndarray]]:
     """Free constant-curvature arcs EP -> TP as exact cubic NURBS: [(control points (4,3), weights (4))].
