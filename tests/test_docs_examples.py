@@ -53,11 +53,13 @@ def test_python_example_runs(where, code, workspace, monkeypatch):
 
 
 def _readme_commands() -> list[list[str]]:
+    """The ``needlenav`` commands of the README's bash blocks, in order, without ``needlenav``."""
     commands = []
-    for _, block in _blocks("bash"):
+    for where, block in _blocks("bash"):
+        if not where.startswith("README.md"):
+            continue
         for line in block.splitlines():
-            line = line.split("#", 1)[0].strip()
-            for part in line.split("&&"):
+            for part in line.split("#", 1)[0].split("&&"):
                 argv = shlex.split(part)
                 if argv and argv[0] == "needlenav":
                     commands.append(argv[1:])
@@ -72,14 +74,8 @@ def test_readme_has_the_commands_this_test_runs():
 @pytest.mark.slow
 def test_readme_commands_run_in_order(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    readme_blocks = [b for w, b in _blocks("bash") if w.startswith("README.md")]
-    for block in readme_blocks:
-        for line in block.splitlines():
-            line = line.split("#", 1)[0].strip()
-            for part in line.split("&&"):
-                argv = shlex.split(part)
-                if argv and argv[0] == "needlenav":
-                    assert main(argv[1:]) == 0, part
+    for argv in _readme_commands():
+        assert main(argv) == 0, " ".join(argv)
 
 
 def _dotted_names() -> list[tuple[str, str]]:
