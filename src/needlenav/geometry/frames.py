@@ -12,6 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: world RAS -> LPS (3D Slicer's markups and segmentations): x and y negated, as a 4x4
+#: transform (its diagonal's first three entries are the per-axis signs)
+RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
 
 def apply_transform(M: np.ndarray, points: np.ndarray) -> np.ndarray:
     """M p = R p + t for points ndarray(..., 3)."""

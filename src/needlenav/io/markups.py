@@ -20,15 +20,16 @@ import os
 
 import numpy as np
 
+from ..geometry.frames import RAS_TO_LPS
 from .atomic import write_text
 
 SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"
           "Schema/markups-schema-v1.0.3.json#")
-RAS_TO_LPS = np.array([-1.0, -1.0, 1.0])
+LPS_SIGNS = RAS_TO_LPS.diagonal()[:3]  # per-axis signs, RAS <-> LPS
 
 
 def ras_to_lps(points: np.ndarray) -> np.ndarray:
-    return np.asarray(points, dtype=float) * RAS_TO_LPS
+    return np.asarray(points, dtype=float) * LPS_SIGNS
 
 
 def _control_point(i: int, label: str, ras) -> dict:
@@ -86,6 +87,6 @@ def read_markup_points(path: str | os.PathLike) -> list[np.ndarray]:
     out = []
     for m in obj["markups"]:
         pts = np.array([cp["position"] for cp in m["controlPoints"]], dtype=float).reshape(-1, 3)
-        sign = RAS_TO_LPS if m.get("coordinateSystem", "LPS") == "LPS" else np.ones(3)
+        sign = LPS_SIGNS if m.get("coordinateSystem", "LPS") == "LPS" else np.ones(3)
         out.append(pts * sign)
     return out

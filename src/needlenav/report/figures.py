@@ -27,7 +27,9 @@ import io
 from dataclasses import dataclass
 
 import numpy as np
+from PIL import Image
 from scipy import ndimage
+from skimage.measure import marching_cubes
 
 from ..scene.volume import Volume
 
@@ -78,8 +80,6 @@ def surface_mesh(mask: np.ndarray, affine: np.ndarray, max_faces: int = 60000,
 
     ``mask``: bool ndarray(I,J,K) on the grid of ``affine`` (ndarray(4,4), voxel -> world).
     """
-    from skimage.measure import marching_cubes
-
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
         return None
@@ -221,8 +221,6 @@ def compose_rgb(background: np.ndarray | None, labels: np.ndarray | None, colour
 
 def png_data_uri(rgb: np.ndarray, flip_rows: bool = True) -> str:
     """A ``data:image/png;base64,...`` URI of an RGB array (rows flipped so that row 0 is at the bottom)."""
-    from PIL import Image
-
     img = Image.fromarray(np.ascontiguousarray(rgb[::-1] if flip_rows else rgb))
     buf = io.BytesIO()
     img.save(buf, format="PNG", optimize=True)

@@ -11,9 +11,9 @@ import os
 
 import numpy as np
 
+from ..geometry.frames import RAS_TO_LPS
 from .volume import Volume
 
-_RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
 def write_segmentation(path: str | os.PathLike, obstacles: Volume, labels: dict, colors: dict | None = None) -> None:
@@ -25,7 +25,7 @@ def write_segmentation(path: str | os.PathLike, obstacles: Volume, labels: dict,
     import slicerio
 
     data = np.asarray(obstacles.data)
-    segmentation = slicerio.create_segmentation(data.shape, _RAS_TO_LPS @ obstacles.affine, dtype="uint8")
+    segmentation = slicerio.create_segmentation(data.shape, RAS_TO_LPS @ obstacles.affine, dtype="uint8")
     values = [int(v) for v in np.unique(data) if v != 0]
     for value in values:
         key = str(value)

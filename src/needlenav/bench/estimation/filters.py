@@ -38,7 +38,7 @@ import numpy as np
 from ...estimation import metrics
 from ...estimation.needles import five_dof
 from ...estimation.registry import get_model, make_filter
-from ...io.atomic import write_csv, write_json
+from ...io.atomic import json_safe, write_csv, write_json
 from ...jobs.runner import run_jobs
 from ..runlog import RunLog
 from . import fig45
@@ -377,13 +377,6 @@ def bench_section(out_dir, quick: bool = False, progress=None, backend: str | No
     summ = summarise(rows)
     defaults = {m: dict(zip(("filter", "reason"), choose_default(summ, m))) for m in summ}
 
-    def clean(o):
-        if isinstance(o, dict):
-            return {k: clean(v) for k, v in o.items()}
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        return o
-
-    write_json(out / "comparison.json", clean({"summary": summ, "default": defaults}))
+    write_json(out / "comparison.json", json_safe({"summary": summ, "default": defaults}))
     crow = contract_rows(rows)
     return report_section(rows), crow, contract_summary(crow)

@@ -23,13 +23,13 @@ import time
 from pathlib import Path
 
 from ...errors import BadInputError
-from ...io.atomic import write_json, write_text
+from ...io.atomic import json_safe, write_json, write_text
 from ...jobs.runner import check_backend, run_jobs
 from ...scene.mni import mni_queries
 from ..runlog import RunLog, check_settings, claim_settings
 from .jobs import BenchConfig, available_methods, load_bench_scene, make_jobs, run_job
 from .report import render_report, write_figure
-from .tables import compute_stats, json_safe, results_csv, summarise, table_3_2_csv
+from .tables import compute_stats, results_csv, summarise, table_3_2_csv
 
 WHAT = "a planning benchmark"
 

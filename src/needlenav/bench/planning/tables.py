@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 
 import numpy as np
 
@@ -212,17 +211,6 @@ def _first_feasible(records, methods) -> dict:
                                 "median_ratio_ompl_over_ours": float(np.median(ratio)) if ratio else None,
                                 "reached_feasible": len(t)}
     return out
-
-
-def json_safe(obj):
-    """JSON-safe: NaN/inf -> None."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def table_3_2_csv(records) -> str:
