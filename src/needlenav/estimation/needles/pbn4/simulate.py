@@ -233,10 +233,6 @@ class Pbn4Truth:
     phi: np.ndarray
     sensors: np.ndarray
 
-    @property
-    def quaternions(self) -> np.ndarray:
-        return rotation_to_quaternion(self.tip_rot)
-
 
 def truth_from_lengths(t: np.ndarray, lengths: np.ndarray, needle: Pbn4Needle,
                        torsion: TorsionParams = TorsionParams(), initial_twist: float = 0.0,
