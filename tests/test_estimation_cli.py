@@ -72,7 +72,7 @@ def test_bad_params_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name", ["kalman", "EKF", "ekf-5dof", "ekf-thesis", ""])
+@pytest.mark.parametrize("name", ["kalman", "EKF", "ekf-5dof", ""])
 def test_unknown_filter_is_bad_input(tmp_path, capsys, name):
     sim = _simulate(tmp_path)
     out = tmp_path / "est.csv"
@@ -129,6 +129,17 @@ def test_ekf_on_a_log_with_axes_says_in_one_line_that_they_are_not_used(tmp_path
     assert (tmp_path / "ekf-gated.csv").read_bytes() != (tmp_path / "plain.csv").read_bytes()
 
 
+def test_ekf_note_on_axes_never_adds_a_second_line_to_a_bad_input_error(tmp_path, capsys):
+    sim = _simulate(tmp_path, "--profile", "p3", "--seed", "2")
+    log5 = _with_axes(tmp_path, sim)
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    capsys.readouterr()
+    assert main(["estimate", "--params", str(sim / "params.toml"), "--log", str(log5), "--out", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not used" not in err
+
+
 def test_estimate_help_says_which_filters_use_the_axes(capsys):
     with pytest.raises(SystemExit):
         main(["estimate", "--help"])
@@ -176,3 +187,19 @@ def test_estimation_bench_quick_writes_contract_files_and_resumes(tmp_path, monk
     assert strip((out / "results.csv").read_text()) == strip(before)
     with pytest.raises(BadInputError, match="other settings"):
         run_estimation_bench(out, quick=False)
+
+
+def test_every_registry_entry_resolves_to_its_implementation():
+    """The table names its implementations as "module:attr" (loaded on first use), which no
+    import checker sees: resolve each, so a typo fails here and not at a user's first call."""
+    import dataclasses
+
+    from needlenav.estimation import registry
+
+    for model in registry.MODELS.values():
+        for ref in (model.simulate, model.run_geometric, *model.filters.values()):
+            parts = [ref.ref] if isinstance(ref, registry.Lazy) else [
+                f"filters.sequential:{ref.filter}", ref.adapter]
+            for part in parts:
+                assert callable(registry._resolve(part)), (model.name, part)
+        assert dataclasses.is_dataclass(model)

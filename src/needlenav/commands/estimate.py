@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 
+import numpy as np
+
 from ..errors import BadInputError
 from ._common import parse_integer
 
@@ -40,9 +42,10 @@ def run(args) -> int:
     model = get_model(params.model)
     filt = make_filter(params, args.filter, seed)
     log = read_insertion_log(args.log, model.n_segments)
-    if args.filter == "ekf" and log.directions is not None:
-        print(f"needlenav estimate: {args.log}: the 5-DoF sensor axes are not used by --filter ekf "
-              "(--filter ekf-gated uses them)", file=sys.stderr)
     track = filt.run(log)
     write_track(args.out, track)
+    if args.filter == "ekf" and log.directions is not None and np.isfinite(log.directions).any():
+        # after the write: a bad --out must stay a one-line error
+        print(f"needlenav estimate: {args.log}: the 5-DoF sensor axes are not used by --filter ekf "
+              "(--filter ekf-gated uses them)", file=sys.stderr)
     return 0

@@ -34,7 +34,7 @@ from types import MappingProxyType
 from typing import Any, Callable, Mapping, Protocol
 
 from ..errors import BadInputError
-from .data import EstimationParams, GeometricResult, InsertionLog, PoseTrack, Simulation
+from .data import N_SEGMENTS, EstimationParams, GeometricResult, InsertionLog, PoseTrack, Simulation
 
 
 class PoseFilter(Protocol):
@@ -82,7 +82,7 @@ class ModelEntry:
 
 MODELS: Mapping[str, ModelEntry] = MappingProxyType({
     "spbn": ModelEntry(
-        name="spbn", n_segments=2, profiles=("p1", "p2", "p3", "p4"),
+        name="spbn", n_segments=N_SEGMENTS["spbn"], profiles=("p1", "p2", "p3", "p4"),
         profile_help=("spbn: p1..p4 = the thesis's four insertions (k1 = 1.85e-4, 3.7e-4, "
                       "9.25e-4, 1.85e-4 mm^-2; 110 mm at 1 mm/s, 10 Hz)"),
         simulate=Lazy("needles.spbn.simulate:simulate_spbn"),
@@ -94,7 +94,7 @@ MODELS: Mapping[str, ModelEntry] = MappingProxyType({
             "pf": Sequential("PosePF", "needles.spbn.adapter:SpbnAdapter"),
         }),
     "pbn4": ModelEntry(
-        name="pbn4", n_segments=4,
+        name="pbn4", n_segments=N_SEGMENTS["pbn4"],
         profiles=("planar-c", "planar-s", "helix", "helix-tight", "paired"),
         profile_help=("pbn4: planar-c (C-curve, delta_H to 8 mm, k = 1.85e-4), planar-s (S-curve, "
                       "delta_H = 8 mm cos, k = 3.7e-4), helix (delta_V, delta_H = 6 mm sin/cos, period "

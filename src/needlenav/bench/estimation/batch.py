@@ -11,8 +11,13 @@ backend: each job carries its own seed.
 :func:`study_jobs` builds the jobs of a folder of insertions (every sub-folder holding a
 ``params.toml`` and a ``log.csv``, as ``needlenav simulate`` writes them). Each job writes
 its EST.csv atomically and returns a one-line summary (rows, seconds and steps per second of
-the filter's run as timed here, share of low-confidence rows, samples rejected); a job whose inputs are bad returns the
-error message instead of stopping the study.
+the filter's run as timed here, share of low-confidence rows, samples rejected); a job whose
+inputs are bad returns the error message instead of stopping the study.
+
+The filter is a registry name (``estimate --filter``): the default ``ekf`` uses the sensor
+positions only, so a study of 5-DoF logs that should use the sensor axes asks for
+``filter="ekf-gated"`` (or ``ukf``/``pf``). Before the layout refactor ``ekf`` switched to
+the gated EKF by itself on such logs.
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ Each (case, sigma, repetition) is one simulated insertion (seed
 
 Per run (CONTRACTS §5 columns, then ours): E_t median / p95 (mm), roll error median / p95
 (deg, torsion wrapped to ±180), orientation (geodesic) median, convergence length (mm of
-insertion after which the roll error stays within 5 deg), steps per second (the filter loop
-timed by the bench around the filter's run on one core, compile excluded: log rows per
-second; for the geometric method likewise). All errors
+insertion after which the roll error stays within 5 deg), steps per second (the filter's
+whole ``run()`` timed by the bench on one core, compile excluded: log rows per second; for
+the geometric method likewise). All errors
 are over both segments and over the insertion after its first 10 mm (the thesis excludes
 the convergence phase); the geometric method only where it defines a pose
 (``defined_fraction``). Extra EKF columns: ``convergence_wrong_roll_mm`` — the same

@@ -299,7 +299,7 @@ def report_section(rows: list[dict]) -> str:
         L += ["", f"### {model}: 5-DoF sensor axes (roll gain)", "",
               "| method | roll median 3-DoF → 5-DoF | roll p95 3-DoF → 5-DoF | convergence from 30° 3-DoF → 5-DoF "
               "median / max [mm] |", "|---|---|---|---|"]
-        for m in ("ekf", "ukf", "pf"):
+        for m in ("ekf", "ukf", "pf"):  # the ekf row's 5-DoF side is `ekf-gated` (see the note below)
             if m not in sm_ or "5dof" not in sm_[m]:
                 continue
             c, f5, w, w5 = (sm_[m].get(k, {}) for k in ("clean", "5dof", "wrong_roll", "5dof_wrong_roll"))
@@ -307,6 +307,8 @@ def report_section(rows: list[dict]) -> str:
                      f"{_f(c.get('roll_p95_deg'))} → {_f(f5.get('roll_p95_deg'))} | "
                      f"{_f(w.get('convergence_mm'), 1)} / {_f(w.get('convergence_max_mm'), 1)} → "
                      f"{_f(w5.get('convergence_mm'), 1)} / {_f(w5.get('convergence_max_mm'), 1)} |")
+        L += ["", "The ekf row's 5-DoF columns are `--filter ekf-gated` (the per-sensor gated EKF, which "
+              "uses the axes); `--filter ekf` itself takes the sensor positions only."]
         pick, why = choose_default(summ, model)
         L += ["", f"**Default filter for {model}: {pick}.** {why}.", ""]
     return "\n".join(L)

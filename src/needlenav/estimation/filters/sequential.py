@@ -1,6 +1,6 @@
 """Sequential filters for any needle model: a per-sensor-gated EKF, a UKF and a particle
 filter, one run loop over a model *adapter* passed in (what it offers:
-:mod:`needlenav.estimation.needles.protocol`; the two needles' adapters are
+:mod:`needlenav.estimation.filters.protocol`; the two needles' adapters are
 ``needles/spbn/adapter.py`` and ``needles/pbn4/adapter.py``).
 
 An adapter carries the model's own process and measurement functions and the filter
@@ -88,10 +88,11 @@ def reacquire_variance(z, h, mask, n_pos_rows: int = 3) -> float:
 
 class _PoseFilterBase:
     """Common run loop: frozen-sample removal, per-sensor gated updates with re-acquisition,
-    confidence columns. Subclasses implement ``_init``, ``_predict``, ``_update_sensor``
-    (returns d2 and whether accepted), ``_couple`` and ``_estimate`` (state, tip stds).
+    confidence columns. Subclasses implement ``_predict``, ``_update_sensor`` (returns d2
+    and whether accepted) and ``_estimate`` (state, tip stds); ``_init`` and ``_couple``
+    here are the Gaussian filters' (the PF overrides both).
 
-    ``adapter``: the needle model (:class:`needlenav.estimation.needles.protocol.NeedleAdapter`);
+    ``adapter``: the needle model (:class:`needlenav.estimation.filters.protocol.NeedleAdapter`);
     its ``params.gate > 0`` fixes the gate, else ``p_false`` sets it per sample size;
     ``use_directions=False`` ignores 5-DoF axes in the log.
     """
@@ -110,6 +111,17 @@ class _PoseFilterBase:
         self.x = prep.x0.copy()
         self.P = prep.P0.copy()
         self.angle_rows = np.zeros(prep.z.shape[1], dtype=np.bool_)
+
+    def _couple(self, k):
+        """The adapter's linear pseudo-measurement (the follow-the-leader coupling), if any, as
+        an exact Kalman update (the Gaussian filters; for a linear h the unscented update
+        equals it). The PF applies it as a likelihood factor instead."""
+        c = self.adapter.coupling(k)
+        if c is None:
+            return
+        G, r = c
+        update_step(self.x, self.P, np.zeros(1), np.array([G @ self.x]), G[None, :],
+                    np.array([[r]]), np.ones(1, dtype=np.bool_), np.zeros(1, dtype=np.bool_), 0.0)
 
     def _threshold(self, dof: int) -> float:
         if self.params.gate > 0:
@@ -188,14 +200,6 @@ class GatedEKF(_PoseFilterBase):
             update_step(self.x, self.P, z, h, H, ad.R, mask, self.angle_rows, 0.0)
         return d2, True
 
-    def _couple(self, k):
-        c = self.adapter.coupling(k)
-        if c is None:
-            return
-        G, r = c
-        update_step(self.x, self.P, np.zeros(1), np.array([G @ self.x]), G[None, :],
-                    np.array([[r]]), np.ones(1, dtype=np.bool_), np.zeros(1, dtype=np.bool_), 0.0)
-
     def _estimate(self):
         ad = self.adapter
         J = ad.tip_jacobian(self.x)  # h with zero sensor offsets
@@ -239,14 +243,6 @@ class PoseUKF(_PoseFilterBase):
             update_from_sigma(self.x, self.P, X, Z, z, ad.R, mask, self.w.Wm, self.w.Wc,
                               ad.angle_states, self.angle_rows, 0.0)
         return d2, True
-
-    def _couple(self, k):
-        c = self.adapter.coupling(k)
-        if c is None:
-            return
-        G, r = c  # linear: the unscented update equals the Kalman one
-        update_step(self.x, self.P, np.zeros(1), np.array([G @ self.x]), G[None, :],
-                    np.array([[r]]), np.ones(1, dtype=np.bool_), np.zeros(1, dtype=np.bool_), 0.0)
 
     def _estimate(self):
         X = self._sigma()

@@ -18,7 +18,7 @@ from numba import njit
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.particle import matrix_sqrt
 from .. import five_dof as fd
-from ..protocol import Prepared
+from ...filters.protocol import Prepared
 from . import model as pm
 from .defaults import ADVANCE_REF_MM
 from .ekf import make_ekf, states_to_track, step

@@ -21,7 +21,7 @@ from numba import njit
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.particle import matrix_sqrt
 from .. import five_dof as fd
-from ..protocol import Prepared
+from ...filters.protocol import Prepared
 from . import model as sm
 from .ekf import SpbnEKF, coupling_lags, coupling_row
 
