@@ -255,6 +255,8 @@ def test_binary_plan_json_is_bad_input(plan_dir, capsys):
     (lambda p: p.update(best=1), "'best' must index candidates"),
     (lambda p: p["candidates"][2]["entry"].__setitem__(0, "1"), "candidates[2].entry"),
     (lambda p: next(c for c in p["candidates"] if "curve" in c)["curve"].update(knots=[0, 1]), ".curve.knots"),
+    (lambda p: next(c for c in p["candidates"] if "curve" in c)["curve"].update(
+        knots=[0.0] * len(next(c for c in p["candidates"] if "curve" in c)["curve"]["knots"])), ".curve.knots"),
     (lambda p: p["failures"][0].pop("reason"), "failures[0]: missing key 'reason'"),
     (lambda p: p["scene"].update(labels=["ventricles"]), "scene.labels"),
 ])
@@ -263,6 +265,20 @@ def test_plan_json_with_a_wrong_field_is_bad_input(plan_dir, capsys, edit, needl
     edit(plan)
     (plan_dir / "plan.json").write_text(json.dumps(plan))
     _assert_bad(capsys, plan_dir, plan_dir, needle)
+
+
+def test_astar_plan_with_null_curvature_and_cost_reads_and_reports(plan_dir, capsys):
+    """CONTRACTS §3: for astar, k_max_per_mm and cost are null (not judged)."""
+    plan = json.loads((plan_dir / "plan.json").read_text())
+    plan["query"]["planner"] = "astar"
+    for c in plan["candidates"]:
+        c.pop("curve", None)
+        c["metrics"].update(k_max_per_mm=None, cost=None)
+    (plan_dir / "plan.json").write_text(json.dumps(plan))
+    back = read_plan_json(plan_dir / "plan.json")
+    assert all(c.metrics["k_max_per_mm"] is None and c.metrics["cost"] is None for c in back.candidates)
+    assert main(["report", str(plan_dir)]) == 0, capsys.readouterr().err
+    assert (plan_dir / "report.html").exists()
 
 
 def test_mni_plan_report_uses_the_t1_and_stays_small(tmp_path):

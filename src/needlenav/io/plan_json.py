@@ -148,8 +148,18 @@ def _candidate(index: int, cand, where: str) -> Candidate:
     return Candidate(entry_index=index, entry=_point(_get(cand, "entry", where), f"{where}.entry"),
                      target=_point(_get(cand, "target", where), f"{where}.target"), points=points,
                      curve=_curve(cand["curve"], f"{where}.curve") if cand.get("curve") is not None else None,
-                     metrics={k: _number(v, f"{where}.metrics.{k}") for k, v in metrics.items()},
+                     metrics={k: _metric(k, v, f"{where}.metrics.{k}") for k, v in metrics.items()},
                      timing_s=_timing(cand, f"{where}.timing_s"))
+
+
+#: metrics CONTRACTS §3 allows to be null (A*: curvature and cost not judged, as in the thesis)
+NULLABLE_METRICS = ("k_max_per_mm", "cost")
+
+
+def _metric(key: str, value, where: str) -> float | None:
+    if value is None and key in NULLABLE_METRICS:
+        return None
+    return _number(value, where)
 
 
 def _failure(index: int, fail, where: str) -> Failure:
@@ -171,8 +181,11 @@ def _curve(obj, where: str) -> NurbsCurve:
     _array(_get(obj, "weights", where), f"{where}.weights",
            f"{len(ctrl)} positive finite numbers (one per control point)",
            lambda a: a.shape == (len(ctrl),) and bool(np.all(a > 0)))
-    _array(_get(obj, "knots", where), f"{where}.knots", f"{len(ctrl) + degree + 1} non-decreasing finite numbers",
-           lambda a: a.shape == (len(ctrl) + degree + 1,) and bool(np.all(np.diff(a) >= 0)))
+    p = degree + 1  # a clamped knot vector on [0, 1], as the writer makes it (NURBS Book eq. 9.8)
+    _array(_get(obj, "knots", where), f"{where}.knots",
+           f"{len(ctrl) + p} non-decreasing numbers, the first {p} equal to 0 and the last {p} to 1",
+           lambda a: (a.shape == (len(ctrl) + p,) and bool(np.all(np.diff(a) >= 0))
+                      and bool(np.all(a[:p] == 0.0)) and bool(np.all(a[-p:] == 1.0))))
     return NurbsCurve.from_dict(obj)
 
 

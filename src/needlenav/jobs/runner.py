@@ -123,28 +123,38 @@ def _run_traced(fn, index: int, job):
 def _process(fn, jobs, workers, initializer, initargs, start_method):
     ctx = mp.get_context(start_method if start_method in mp.get_all_start_methods() else None)
     started = ctx.Array("q", len(jobs), lock=False)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(started, initializer, tuple(initargs))) as pool:
-        futures = {pool.submit(_run_traced, fn, i, job): i for i, job in enumerate(jobs)}
-        try:
-            for fut in as_completed(futures):
-                result = fut.result()
-                yield jobs[futures[fut]], result
-        except BrokenProcessPool:
-            raise _worker_died(pool, futures, started, jobs) from None
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(started, initializer, tuple(initargs)))
+    futures: dict = {}
+    try:
+        for i, job in enumerate(jobs):
+            futures[pool.submit(_run_traced, fn, i, job)] = i
+        for fut in as_completed(futures):
+            yield jobs[futures[fut]], fut.result()
+    except BrokenProcessPool:
+        # the worker processes (a private attribute of the executor, cleared by shutdown; without
+        # it every job in flight is named). shutdown(wait=True) waits for the executor's own
+        # thread, which terminates the survivors and reaps them all, so the exit codes read
+        # afterwards are final (reaping them from this thread too would race with it).
+        procs = dict(getattr(pool, "_processes", None) or {})
+        pool.shutdown(wait=True)
+        raise _worker_died(procs, futures, started, jobs) from None
+    except BaseException:
+        # a job's error, an error of the consumer, Ctrl-C or an abandoned generator: do not run
+        # every queued job before it reaches the caller
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
-def _worker_died(pool, futures, started, jobs) -> WorkerDiedError:
-    """The error for a broken pool, naming the job(s) the dead worker was running."""
+def _worker_died(procs: dict, futures, started, jobs) -> WorkerDiedError:
+    """The error for a broken pool, naming the job(s) the dead worker was running.
+
+    ``procs``: pid -> Process of the pool's workers, all of them reaped. The dead worker is the
+    one whose exit code is neither 0 nor the SIGTERM the executor sent the others."""
     finished = {i for fut, i in futures.items()  # results that arrived before the break are not in doubt
                 if fut.done() and not fut.cancelled() and fut.exception() is None}
     in_flight = [i for i in range(len(jobs)) if started[i] and i not in finished]
-    # exit codes of the pool's processes (a private attribute of the executor; without it every
-    # job in flight is named). The executor terminates the survivors and joins them on its own
-    # thread: wait for that.
-    procs = dict(getattr(pool, "_processes", None) or {})
-    for proc in procs.values():
-        proc.join(timeout=5.0)
     codes = {pid: proc.exitcode for pid, proc in procs.items()}
     dead = [i for i in in_flight if codes.get(started[i]) not in (None, 0, -signal.SIGTERM)]
     named = dead or in_flight

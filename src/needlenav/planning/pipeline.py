@@ -23,8 +23,8 @@ Steps (thesis Fig. 3.1):
 6. candidates ranked by F_cost (ties: entry index), failures kept with their reasons.
 
 Entry points run as jobs of :func:`needlenav.jobs.runner.run_jobs` (``serial`` for one
-worker, else ``process`` with forked workers, the scene, planner and target sent once per
-worker by its initialiser). A worker process that dies (a crash in compiled code, the
+worker, else ``process`` with forked workers that inherit the scene and build the planner
+once each in the runner's initializer). A worker process that dies (a crash in compiled code, the
 out-of-memory killer, a signal) breaks the pool; the plan is then abandoned with a
 :class:`WorkerDiedError` that names the entry point that worker was planning (the
 runner tells the dead worker from the others by its exit code; when that cannot be
@@ -33,6 +33,7 @@ decided, every entry point in flight is named).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Callable
 
@@ -143,14 +144,18 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     results: list[dict] = [None] * len(eps)
     saved = dict(_WORKER)  # the serial backend initialises this process: restored afterwards
     try:
-        # one worker: this process; else forked workers (the scene is inherited, not pickled)
+        # one worker: this process; else forked workers, so that the scene (clearance grid,
+        # masks: ~100 MB for the built-in brain) is inherited instead of pickled to each. The
+        # runner's default is spawn; fork is safe here because the planner is built in each
+        # child (the initializer) and nothing but read-only arrays is shared with the parent.
         stream = runner.run_jobs(_plan_one, jobs, backend="serial" if workers == 1 else "process", workers=workers,
                                  initializer=_init_worker, start_method="fork",
                                  initargs=(scene, planner, planner_options, needle, target, cost))
-        for done, (_, res) in enumerate(stream, start=1):
-            results[res["index"]] = res
-            if on_progress:
-                on_progress(done, len(eps))
+        with contextlib.closing(stream):  # an error below stops the queued entry points too
+            for done, (_, res) in enumerate(stream, start=1):
+                results[res["index"]] = res
+                if on_progress:
+                    on_progress(done, len(eps))
     except runner.WorkerDiedError as died:
         raise WorkerDiedError(died) from None
     finally:

@@ -4,8 +4,9 @@ A planner is given a :class:`PlanningProblem` — the scene (clearance field, wo
 one entry point, the target and the needle — and a random generator, and returns one
 :class:`PathResult`: the path it proposes for that entry point. It raises
 :class:`~needlenav.errors.NoFeasiblePathError` with a reason when it finds none. The
-pipeline, not the planner, verifies every returned path against the hard constraints
-(CONTRACTS §2), computes the metrics and ranks the entry area.
+caller, not the planner, verifies every returned path against the hard constraints
+(CONTRACTS §2) and computes the metrics (:func:`needlenav.planning.evaluate.evaluate`, used
+by the pipeline, which ranks the entry area, and by the planning benchmark).
 
 Planners are chosen by name through :func:`needlenav.planning.registry.get_planner`.
 """

@@ -92,12 +92,25 @@ def _xyz(p) -> str:
     return "(" + ", ".join(f"{v:.1f}" for v in p) + ")"
 
 
+def _g(value, spec: str = ".4g") -> str:
+    """A metric for display; CONTRACTS §3 lets A* leave k_max and cost null (not judged)."""
+    return "not judged" if value is None else format(value, spec)
+
+
+def _colour_by(cands) -> tuple[np.ndarray, str, str]:
+    """What the paths are coloured by: cost F, or the length where a planner leaves the cost
+    null (A*); (values, colour-bar title, legend word)."""
+    if all(c.metrics["cost"] is not None for c in cands):
+        return np.array([c.metrics["cost"] for c in cands], float), "cost F", "cost"
+    return np.array([c.metrics["length_mm"] for c in cands], float), "length mm", "length"
+
+
 def _hover(rank: int, c: Candidate, best: bool) -> str:
     m = c.metrics
     head = f"<b>{'best path' if best else 'candidate'} #{rank}</b>"
-    return (f"{head}<br>cost F = {m['cost']:.4g}<br>length = {m['length_mm']:.1f} mm"
+    return (f"{head}<br>cost F = {_g(m['cost'])}<br>length = {m['length_mm']:.1f} mm"
             f" (l̂ = {m['normalized_length_pct']:.2f} %)<br>d_min = {m['d_min_mm']:.2f} mm,"
-            f" d̄ = {m['d_mean_mm']:.2f} mm<br>k_max = {m['k_max_per_mm']:.4g} mm⁻¹"
+            f" d̄ = {m['d_mean_mm']:.2f} mm<br>k_max = {_g(m['k_max_per_mm'])} mm⁻¹"
             f"<br>entry {_xyz(c.entry)}<extra></extra>")
 
 
@@ -155,7 +168,7 @@ def view3d_figure(plan: Plan, scene, face_budget: int = 60000):
             traces.append(_mesh_trace(patch, "#35c759", f"entry area (r = {radius:g} mm)", 0.6))
     cands = plan.candidates
     if cands:
-        costs = np.array([c.metrics["cost"] for c in cands])
+        costs, colour_title, colour_word = _colour_by(cands)
         line_colours, lo, hi = _cost_colours(costs)
         order = list(range(1, len(cands))) + [0]  # the best (first) drawn last, on top
         for i in order:
@@ -165,15 +178,15 @@ def view3d_figure(plan: Plan, scene, face_budget: int = 60000):
             traces.append(go.Scatter3d(
                 x=pts[:, 0], y=pts[:, 1], z=pts[:, 2], mode="lines",
                 line=dict(color=F.BEST_COLOUR if is_best else line_colours[i], width=11 if is_best else 4),
-                name=(f"best path #{i + 1} (cost {c.metrics['cost']:.3g})" if is_best
-                      else "candidates (coloured by cost)"),
+                name=(f"best path #{i + 1} (cost {_g(c.metrics['cost'], '.3g')})" if is_best
+                      else f"candidates (coloured by {colour_word})"),
                 legendgroup="best" if is_best else "candidates", showlegend=is_best or i == order[0],
                 hovertemplate=_hover(i + 1, c, is_best)))
         entries = np.array([c.entry for c in cands])
         traces.append(go.Scatter3d(
             x=entries[:, 0], y=entries[:, 1], z=entries[:, 2], mode="markers", name="entry points (feasible)",
             marker=dict(size=5, color=costs, colorscale="Viridis", cmin=lo, cmax=hi if hi > lo else lo + 1,
-                        colorbar=dict(title=dict(text="cost F"), len=0.55, x=1.0, thickness=14),
+                        colorbar=dict(title=dict(text=colour_title), len=0.55, x=1.0, thickness=14),
                         line=dict(color="#222", width=1)),
             text=[f"#{i + 1}" for i in range(len(cands))],
             hovertemplate="entry point %{text}<br>(%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
@@ -321,7 +334,7 @@ def candidate_rows(plan: Plan) -> list[list[str]]:
         total = c.timing_s.get("total")
         rows.append([f"#{i + 1}" + (" (best)" if i == 0 else ""), _xyz(c.entry),
                      f"{m['length_mm']:.1f}", f"{m['normalized_length_pct']:.2f}", f"{m['d_min_mm']:.2f}",
-                     f"{m['d_mean_mm']:.2f}", f"{m['k_max_per_mm']:.4g}", f"{m['cost']:.4g}",
+                     f"{m['d_mean_mm']:.2f}", _g(m['k_max_per_mm']), _g(m['cost']),
                      f"{total:.2f}" if total is not None else "—"])
     return rows
 
@@ -355,7 +368,7 @@ def planning_report_html(plan_dir: str | Path) -> str:
     if plan.best is not None:
         b = plan.best.metrics
         summary.append(("best path", f"#1: length {b['length_mm']:.1f} mm, d_min {b['d_min_mm']:.2f} mm, "
-                                     f"k_max {b['k_max_per_mm']:.4g} mm⁻¹, cost {b['cost']:.4g}"))
+                                     f"k_max {_g(b['k_max_per_mm'])} mm⁻¹, cost {_g(b['cost'])}"))
     sections = [Section("Query and outcome", (facts(summary),))]
     fig3d, colours = view3d_figure(plan, scene)
     sections.append(Section("3D view", (Figure("view3d", fig3d, height_px=720, caption=(

@@ -26,16 +26,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...errors import BadInputError
 from ...planning.evaluate import evaluate
 from ...planning.problem import NeedleSpec, PlanningProblem
-from ...planning.registry import get_planner, missing_dependency
+from ...planning.registry import PLANNER_TABLE, get_planner, missing_dependency
 from ...planning.rrt_star import RRTStarParams
 from ...scene.entry import entry_points
 from ...scene.loading import load_scene
 
+# the bench's methods, in the order that is part of every job's seed (never reorder)
 METHODS = ("ksv", "ellipsoidal", "rg-rrt", "astar", "ompl-rrtstar", "ompl-bitstar",
            "ompl-informed-rrtstar", "ompl-vana")
-OMPL_METHODS = tuple(m for m in METHODS if m.startswith("ompl-"))
+OMPL_METHODS = tuple(m for m in METHODS if PLANNER_TABLE[m][2] == "ompl")
 KINDS = ("grid", "t32", "first")
 
 
@@ -57,6 +59,10 @@ class BenchConfig:
     def make(cls, quick: bool, **overrides) -> "BenchConfig":
         base = dict(queries=3, max_entries=5, ompl_budget_s=1.0) if quick else {}
         base.update(overrides)
+        unknown = [m for m in base.get("methods", ()) if m not in PLANNER_TABLE]
+        if unknown:
+            raise BadInputError(f"unknown planner(s) {', '.join(map(repr, unknown))}; "
+                                f"choose from {', '.join(PLANNER_TABLE)}")
         return cls(quick=quick, **base)
 
     def to_json(self) -> dict:
