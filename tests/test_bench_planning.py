@@ -158,3 +158,24 @@ def test_cli_bad_bench_arguments_exit_2_and_write_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--scheduler is only used with --backend dask" in err
     assert not out.exists()
+
+
+def test_table_3_3_counts_a_failed_centre_run_with_its_measured_total():
+    """Table 3.3 (raw-path seconds, KSV vs ellipsoidal, per area centre): a success counts with
+    its planner's ``raw_paths`` stage, a failure (a planner reports no stage times then) with
+    the total the bench measured around its call, for both methods alike."""
+    from needlenav.bench.planning.tables import _table_3_3, raw_path_seconds
+
+    def rec(method, query, success, seconds):
+        return {"kind": "grid", "method": method, "query": query, "entry_index": 0, "success": success,
+                "seconds": seconds}
+
+    ok = rec("ksv", "A", True, {"raw_paths": 0.2, "total": 0.9})
+    failed = rec("ellipsoidal", "A", False, {"total": 1.5})
+    assert raw_path_seconds(ok) == 0.2 and raw_path_seconds(failed) == 1.5
+    assert raw_path_seconds(rec("astar", "A", True, {"total": 0.4})) is None  # no raw-path stage
+    records = [ok, failed, rec("ksv", "B", False, {"total": 3.0}), rec("ellipsoidal", "B", True,
+               {"raw_paths": 0.5, "total": 0.6}), rec("ksv", "C", True, {"raw_paths": 0.1, "total": 0.2})]
+    table = _table_3_3(records)
+    assert table["trials"] == 2  # A and B (C has no ellipsoidal run)
+    assert table["ellipsoidal"][1] == 1.0 and table["ksv"][1] == 1.6  # medians of (1.5, 0.5), (0.2, 3.0)

@@ -12,7 +12,9 @@
 - ``bench estimation --quick`` and ``bench planning --quick --backend serial``;
 
 and writes each output into ``DIR/raw/`` and a normalised copy into ``DIR/norm/``: timing
-fields (CONTRACTS §3: ``timing_s``, ``seconds…``, ``steps_per_s``) dropped, OMPL rows
+fields (CONTRACTS §3: ``timing_s``, ``seconds…``, ``steps_per_s``; bench planning's wall
+times, time to the first path and Table 3.3 seconds, its trial count kept; the default
+filter's prose, which quotes steps/s) dropped, OMPL rows and OMPL statistics entries
 (wall-clock budgets, exempt) dropped, JSON re-dumped with sorted keys. ``compare`` diffs the
 normalised trees byte for byte and exits 1 on any difference.
 
@@ -51,8 +53,21 @@ def _strip_json(value):
     if isinstance(value, dict):
         return {k: _strip_json(v) for k, v in sorted(value.items()) if not _is_timing(k)}
     if isinstance(value, list):
-        return [_strip_json(v) for v in value]
+        return [_strip_json(v) for v in value if not _is_ompl_entry(v)]
     return value
+
+
+def _is_ompl_entry(value) -> bool:
+    """A statistics entry comparing against an OMPL planner (wall-clock budgets: exempt)."""
+    return isinstance(value, dict) and str(value.get("other", "")).startswith("ompl-")
+
+
+def _strip_stats(stats: dict) -> dict:
+    """bench planning's stats.json: wall times, time-to-first-path and Table 3.3 (seconds)
+    are timing; Table 3.3's number of trials is not and is kept."""
+    out = {k: v for k, v in stats.items() if k not in ("wall_time", "first_feasible", "table_3_3")}
+    out["table_3_3_trials"] = (stats.get("table_3_3") or {}).get("trials")
+    return out
 
 
 def _normalise_csv(src: Path, dst: Path) -> None:
@@ -91,7 +106,13 @@ def _normalise_tree(raw: Path, norm: Path) -> None:
         elif src.suffix == ".jsonl":
             _normalise_jsonl(src, dst)
         elif src.suffix == ".json":
-            data = _strip_json(json.loads(src.read_text()))
+            data = json.loads(src.read_text())
+            if src.name == "stats.json" and isinstance(data, dict):
+                data = _strip_stats(data)
+            if src.name == "comparison.json" and isinstance(data, dict):
+                for d in (data.get("default") or {}).values():
+                    d.pop("reason", None)  # prose that quotes the measured steps/s
+            data = _strip_json(data)
             if src.name == "summary.json" and isinstance(data, dict):
                 data = {k: v for k, v in data.items() if not k.startswith("ompl-")}
             dst.write_text(json.dumps(data, sort_keys=True, indent=1) + "\n")
@@ -149,6 +170,10 @@ def record(out: Path, filter_names: dict[str, str]) -> None:
 
 
 def compare(before: Path, after: Path) -> int:
+    for tree in (before, after):  # normalise again from the raw outputs (the rules may have grown)
+        if (tree / "raw").is_dir():
+            shutil.rmtree(tree / "norm", ignore_errors=True)
+            _normalise_tree(tree / "raw", tree / "norm")
     a, b = before / "norm", after / "norm"
     names = sorted({p.relative_to(a) for p in a.rglob("*") if p.is_file()}
                    | {p.relative_to(b) for p in b.rglob("*") if p.is_file()})

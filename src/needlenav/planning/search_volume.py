@@ -194,8 +194,8 @@ class ArcLensRegion:
     (for D >= 2r, the half-disc of diameter D). The thesis's KSV assumes the needle
     leaves EP along the EP->TP axis; a single arc of curvature k_max, which leaves at an
     angle, bulges farther (11.5 mm against the KSV's 7.6 mm at D = 78 mm, k = 0.014).
-    The KSV planner searches this lens, with the KSV inside it, when the KSV yields no
-    path.
+    No planner samples this region: it measures what the KSV leaves out (docs/planning.md);
+    after a KSV failure the KSV planner tries those arcs themselves (``ksv.py``).
     """
 
     entry: np.ndarray
