@@ -29,7 +29,7 @@ def test_scalar_validity_test_agrees_with_the_scene():
 
 def test_scalar_validity_test_in_a_local_frame():
     scene = box_scene(n=32, obstacle=lambda w: np.linalg.norm(w - [2, 1, 0], axis=1) < 5)
-    T = chord_transform(np.array([-10.0, 3.0, 1.0]), np.array([12.0, -4.0, 2.0]))
+    T = chord_transform(np.array([-10.0, 3.0, 1.0]), np.array([12.0, -4.0, 2.0]), "least")
     local = np.random.default_rng(1).uniform(-10, 25, size=(400, 3))
     world = local @ T[:3, :3].T + T[:3, 3]
     test = FieldLookup(scene, 1.25, transform=T)
@@ -52,7 +52,7 @@ def test_scalar_validity_margin_ramps_from_entry_and_target():
 
 def test_chord_transform_is_orthonormal_and_maps_x_to_entry_target():
     ep, tp = np.array([3.0, -2.0, 5.0]), np.array([-20.0, 14.0, -1.0])
-    T = chord_transform(ep, tp)
+    T = chord_transform(ep, tp, "least")
     R = T[:3, :3]
     assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
     D = np.linalg.norm(tp - ep)

@@ -65,7 +65,7 @@ def chord_axis(entry: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float
     return chord / length, length
 
 
-def chord_frame(entry: np.ndarray, target: np.ndarray, helper: str = "z"):
+def chord_frame(entry: np.ndarray, target: np.ndarray, helper: str):
     """(u, a, b, D): the right-handed orthonormal frame of the chord entry -> target
     (ndarray(3) each) and its length D (mm); ``helper`` picks the axis a is built from."""
     u, length = chord_axis(entry, target)
@@ -83,7 +83,7 @@ def chord_frame(entry: np.ndarray, target: np.ndarray, helper: str = "z"):
     return u, a, np.cross(u, a), length
 
 
-def chord_transform(entry: np.ndarray, target: np.ndarray, helper: str = "least") -> np.ndarray:
+def chord_transform(entry: np.ndarray, target: np.ndarray, helper: str) -> np.ndarray:
     """ndarray(4,4) local->world: origin at entry, local x along entry -> target, y = a, z = b."""
     u, a, b, _ = chord_frame(entry, target, helper)
     T = np.eye(4)

@@ -65,6 +65,12 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
+def finite_or_none(value) -> float | None:
+    """``float(value)``, or None for NaN/inf (standard JSON and CSV cells have neither)."""
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
 def json_safe(obj):
     """``obj`` with every NaN/inf float (in dicts, lists, tuples) replaced by None: standard
     JSON has neither, and ``json.dumps`` would write the non-standard ``NaN``."""
@@ -72,8 +78,8 @@ def json_safe(obj):
         return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+    if isinstance(obj, float):
+        return finite_or_none(obj)
     return obj
 
 

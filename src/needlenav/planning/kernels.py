@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .validity import FieldLookup, _lookup
+from .validity import FieldLookup, lookup_point
 
 
 def compact_basis(basis: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
@@ -77,7 +77,7 @@ def _kernel(W, P, B, first, grid, inv, has_mask, mask, radius, pts, kappa, speed
             pts[t, s, 0] = cx0
             pts[t, s, 1] = cy0
             pts[t, s, 2] = cz0
-            ins, v = _lookup(cx0, cy0, cz0, grid, inv, has_mask, mask)
+            ins, v = lookup_point(cx0, cy0, cz0, grid, inv, has_mask, mask)
             inside[t, s] = ins
             sc[t, s] = v - radius
 

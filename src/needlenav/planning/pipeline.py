@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import BadInputError
 from ..jobs import runner
 from ..scene.entry import entry_points
-from .evaluate import evaluate
+from .evaluate import Evaluation, evaluate
 from .metrics import CostWeights
 from .plan import Candidate, Failure, Plan
 from .problem import NeedleSpec, PlanningProblem
@@ -104,17 +104,12 @@ def _init_worker(scene, planner_name, planner_options, needle, target, cost):
                    target=target, cost=cost)
 
 
-def _plan_one(job: tuple) -> dict:
-    """Plan, verify and measure one entry point ``(index, entry, seed_seq)`` inside a worker. Plain data out."""
-    index, entry, seed_seq = job
+def _plan_one(job: tuple) -> Evaluation:
+    """Plan, verify and measure one entry point ``(index, entry, seed_seq)`` inside a worker."""
+    _, entry, seed_seq = job
     w = _WORKER
     problem = PlanningProblem(w["scene"], np.asarray(entry, float), np.asarray(w["target"], float), w["needle"])
-    ev = evaluate(problem, w["planner"], np.random.default_rng(seed_seq), w["cost"])
-    if not ev.ok:
-        reason = f"verification failed: {ev.reason}" if ev.failed_verification else ev.reason
-        return {"index": index, "entry": entry, "ok": False, "reason": reason, "timing_s": ev.timing_s}
-    return {"index": index, "entry": entry, "ok": True, "points": ev.points, "curve": ev.curve,
-            "metrics": ev.metrics, "timing_s": ev.timing_s, "info": ev.info}
+    return evaluate(problem, w["planner"], np.random.default_rng(seed_seq), w["cost"])
 
 
 def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, entry_radius_mm: float = 10.0,
@@ -141,7 +136,7 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     seeds = np.random.SeedSequence(int(seed)).spawn(len(eps))
     jobs = [(i, ep, seeds[i]) for i, ep in enumerate(eps)]
     workers = min(max(1, int(workers)), len(eps))
-    results: list[dict] = [None] * len(eps)
+    results: list[Evaluation | None] = [None] * len(eps)
     saved = dict(_WORKER)  # the serial backend initialises this process: restored afterwards
     try:
         # one worker: this process; else forked workers, so that the scene (clearance grid,
@@ -152,8 +147,8 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
                                  initializer=_init_worker, start_method="fork",
                                  initargs=(scene, planner, planner_options, needle, target, cost))
         with contextlib.closing(stream):  # an error below stops the queued entry points too
-            for done, (_, res) in enumerate(stream, start=1):
-                results[res["index"]] = res
+            for done, ((index, _, _), ev) in enumerate(stream, start=1):
+                results[index] = ev
                 if on_progress:
                     on_progress(done, len(eps))
     except runner.WorkerDiedError as died:
@@ -161,22 +156,22 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     finally:
         _WORKER.clear()
         _WORKER.update(saved)
-    return _assemble(scene, entry, target, needle, entry_radius_mm, planner, seed, results, t_start)
+    return _assemble(scene, entry, target, needle, entry_radius_mm, planner, seed, eps, results, t_start)
 
 
-def _assemble(scene, entry, target, needle, radius, planner, seed, results, t_start) -> Plan:
+def _assemble(scene, entry, target, needle, radius, planner, seed, eps, results, t_start) -> Plan:
     cands, fails, notes = [], [], []
-    for r in results:
-        if r["ok"]:
-            cands.append(Candidate(entry_index=r["index"], entry=np.asarray(r["entry"], float), target=target,
-                                   points=r["points"], curve=r["curve"], metrics=r["metrics"],
-                                   timing_s=r["timing_s"], info=r["info"]))
-            attempt = r["info"].get("attempt")
+    for i, (ep, ev) in enumerate(zip(eps, results)):
+        ep = np.asarray(ep, float)
+        if ev.ok:
+            cands.append(Candidate(entry_index=i, entry=ep, target=target, points=ev.points, curve=ev.curve,
+                                   metrics=ev.metrics, timing_s=ev.timing_s, info=ev.info))
+            attempt = ev.info.get("attempt")
             if attempt and attempt != "ksv":
-                notes.append(f"entry point {r['index']}: search region {attempt}")
+                notes.append(f"entry point {i}: search region {attempt}")
         else:
-            fails.append(Failure(entry_index=r["index"], entry=np.asarray(r["entry"], float), reason=r["reason"],
-                                 timing_s=r["timing_s"]))
+            reason = f"verification failed: {ev.reason}" if ev.failed_verification else ev.reason
+            fails.append(Failure(entry_index=i, entry=ep, reason=reason, timing_s=ev.timing_s))
     cands.sort(key=lambda c: (c.metrics["cost"], c.entry_index))
     vox = [float(v) for v in scene.obstacles.voxel_sizes]
     return Plan(

@@ -16,7 +16,7 @@ target itself need only have surface clearance >= 0. :func:`safety_margin` compu
 NumPy; margin_mm = 0 gives the plain contract test.
 
 The searches (RRT* edges, EOP samples, OMPL states) call the test millions of times, so
-it runs compiled (numba): :func:`_lookup` is ``scipy.ndimage.map_coordinates(order=1,
+it runs compiled (numba): :func:`lookup_point` is ``scipy.ndimage.map_coordinates(order=1,
 mode="nearest")`` re-written for one world point — the voxel coordinate is clamped to
 [0, n-1] per axis and the 8 neighbours are blended — with the Volume's inside test (voxel
 coordinate within [-0.5, n-0.5]) and the brain mask's nearest voxel, through one
@@ -50,7 +50,7 @@ def safety_margin(points: np.ndarray, entry: np.ndarray, target: np.ndarray, mar
 
 
 @numba.njit(cache=True, inline="always")
-def _lookup(x0, y0, z0, grid, inv, has_mask, mask):
+def lookup_point(x0, y0, z0, grid, inv, has_mask, mask):
     """(inside workspace, clearance) at one world point: Volume.contains + nearest mask voxel,
     and map_coordinates(order=1, mode="nearest") on the clearance grid."""
     ni, nj, nk = grid.shape
@@ -85,7 +85,7 @@ def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask
     de = np.sqrt((x - entry[0]) ** 2 + (y - entry[1]) ** 2 + (z - entry[2]) ** 2)
     dt = np.sqrt((x - target[0]) ** 2 + (y - target[1]) ** 2 + (z - target[2]) ** 2)
     req = min(margin, slope * min(de, dt)) if margin > 0 else 0.0
-    ins, v = _lookup(x, y, z, grid, inv, has_mask, mask)
+    ins, v = lookup_point(x, y, z, grid, inv, has_mask, mask)
     return ins and (v - radius >= req)
 
 
@@ -93,7 +93,7 @@ def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask
 def _free_points(pts, required, grid, inv, has_mask, mask, radius, out):
     """out[i] = point i inside the workspace with surface clearance >= required[i]."""
     for i in range(pts.shape[0]):
-        ins, v = _lookup(pts[i, 0], pts[i, 1], pts[i, 2], grid, inv, has_mask, mask)
+        ins, v = lookup_point(pts[i, 0], pts[i, 1], pts[i, 2], grid, inv, has_mask, mask)
         out[i] = ins and (v - radius >= required[i])
 
 

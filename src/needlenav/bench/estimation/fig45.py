@@ -43,7 +43,7 @@ import numpy as np
 from ...estimation import metrics
 from ...estimation.needles.spbn.simulate import K1_NOMINAL
 from ...estimation.registry import get_model, make_filter
-from ...io.atomic import atomic_path
+from ...io.atomic import atomic_path, finite_or_none
 from ..runlog import RunLog
 from .timing import timed
 
@@ -82,11 +82,6 @@ def insertion_seed(case: str, sigma: float, rep: int) -> int:
     """The seed of one simulated two-segment insertion (both methods see it)."""
     ss = np.random.SeedSequence([CASES.index(case), SIGMAS.index(sigma) if sigma in SIGMAS else int(sigma * 1000), rep])
     return int(ss.generate_state(1)[0])
-
-
-def _finite(v):
-    v = float(v)
-    return v if np.isfinite(v) else None
 
 
 def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict]:
@@ -141,17 +136,17 @@ def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict
 
 def _row(method, case, sigma, rep, et, roll, ang, geo, mask, conv, sps, sec, conv_w=None, et_k=None,
          k1_err=None, roll_p=None, defined=1.0):
-    q = lambda a, p: _finite(np.percentile(a[mask], p)) if mask.any() else None  # noqa: E731
+    q = lambda a, p: finite_or_none(np.percentile(a[mask], p)) if mask.any() else None  # noqa: E731
     return {"method": method, "case": case, "sigma_mm": sigma, "repetition": rep,
             "e_t_median_mm": q(et, 50), "e_t_p95_mm": q(et, 95), "roll_median_deg": q(roll, 50),
             "roll_p95_deg": q(roll, 95), "orientation_median_deg": q(geo, 50),
-            "convergence_mm": _finite(conv), "steps_per_s": _finite(sps),
+            "convergence_mm": finite_or_none(conv), "steps_per_s": finite_or_none(sps),
             "yaw_median_deg": q(ang["yaw"], 50), "pitch_median_deg": q(ang["pitch"], 50),
-            "defined_fraction": _finite(defined),
-            "convergence_wrong_roll_mm": None if conv_w is None else _finite(conv_w),
-            "e_t_median_nominal_k1_mm": None if et_k is None else _finite(et_k),
-            "k1_final_rel_error": None if k1_err is None else _finite(k1_err),
-            "roll_p95_nocoupling_deg": None if roll_p is None else _finite(roll_p),
+            "defined_fraction": finite_or_none(defined),
+            "convergence_wrong_roll_mm": None if conv_w is None else finite_or_none(conv_w),
+            "e_t_median_nominal_k1_mm": None if et_k is None else finite_or_none(et_k),
+            "k1_final_rel_error": None if k1_err is None else finite_or_none(k1_err),
+            "roll_p95_nocoupling_deg": None if roll_p is None else finite_or_none(roll_p),
             "seconds_run": sec}
 
 
@@ -196,8 +191,8 @@ def pooled_table(samples_dir: Path, cfg) -> dict:
             for k, v in acc.items():
                 v = np.concatenate(v)
                 v = v[np.isfinite(v)]
-                ent[f"{k}_median"] = _finite(np.median(v)) if v.size else None
-                ent[f"{k}_p95"] = _finite(np.percentile(v, 95)) if v.size else None
+                ent[f"{k}_median"] = finite_or_none(np.median(v)) if v.size else None
+                ent[f"{k}_p95"] = finite_or_none(np.percentile(v, 95)) if v.size else None
                 ent["n"] = int(v.size)
             table[f"{s:.2f}"][m] = ent
     return table
@@ -214,7 +209,7 @@ def _stats(rows):
         v = np.array([r[k] for r in rows if r[k] is not None], dtype=float)
         v = v[np.isfinite(v)]
         for name, q in (("median", 50), ("q25", 25), ("q75", 75)):
-            out[name][k] = _finite(np.percentile(v, q)) if v.size else None
+            out[name][k] = finite_or_none(np.percentile(v, q)) if v.size else None
     return out
 
 
@@ -235,11 +230,11 @@ def summarise(rows, cfg) -> dict:
             if m == "ekf":
                 cw = np.array([r["convergence_wrong_roll_mm"] for r in sub], dtype=float)
                 c0 = np.array([r["convergence_mm"] for r in sub], dtype=float)
-                e["convergence_right_start_mm"] = {"median": _finite(np.median(c0)), "max": _finite(np.max(c0))}
-                e["k1_final_rel_error_median"] = _finite(np.median([r["k1_final_rel_error"] for r in sub]))
-                e["e_t_median_nominal_k1_mm"] = _finite(np.median([r["e_t_median_nominal_k1_mm"] for r in sub]))
-                e["convergence_wrong_roll_mm"] = {"median": _finite(np.median(cw)),
-                                                   "max": _finite(np.max(cw)),
+                e["convergence_right_start_mm"] = {"median": finite_or_none(np.median(c0)), "max": finite_or_none(np.max(c0))}
+                e["k1_final_rel_error_median"] = finite_or_none(np.median([r["k1_final_rel_error"] for r in sub]))
+                e["e_t_median_nominal_k1_mm"] = finite_or_none(np.median([r["e_t_median_nominal_k1_mm"] for r in sub]))
+                e["convergence_wrong_roll_mm"] = {"median": finite_or_none(np.median(cw)),
+                                                   "max": finite_or_none(np.max(cw)),
                                                    "share_within_10mm": float(np.mean(cw <= 10.0))}
             s["by_sigma"][f"{sg:.2f}"] = e
         summary[m] = s

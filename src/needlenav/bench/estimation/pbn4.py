@@ -36,7 +36,7 @@ from ...estimation import metrics
 from ...estimation.needles.pbn4 import model as pm
 from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf
 from ...estimation.registry import get_model
-from ...io.atomic import write_csv, write_json
+from ...io.atomic import finite_or_none, write_csv, write_json
 from ..runlog import RunLog, claim_settings
 from .timing import timed
 
@@ -63,11 +63,6 @@ def _seed(case: str, sigma: float, rep: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def _f(v):
-    v = float(v)
-    return v if np.isfinite(v) else None
-
-
 def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
     model = get_model("pbn4")
     sim = model.simulate(case, sigma, _seed(case, sigma, rep))
@@ -79,7 +74,7 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
         et = metrics.position_error(track.position, truth.position)
         roll = np.abs(metrics.roll_error_deg(track.roll_deg, truth.roll_deg))
         geo = metrics.orientation_error_deg(track.quaternion, truth.quaternion)
-        q = lambda a, p: _f(np.percentile(a[mask], p)) if mask.any() else None  # noqa: E731
+        q = lambda a, p: finite_or_none(np.percentile(a[mask], p)) if mask.any() else None  # noqa: E731
         return roll, {"e_t_median_mm": q(et, 50), "e_t_p95_mm": q(et, 95), "roll_median_deg": q(roll, 50),
                       "roll_p95_deg": q(roll, 95), "orientation_median_deg": q(geo, 50)}
 
@@ -92,7 +87,7 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
         L, dlr, z, valid = filt.inputs(log)
         h = np.array([pm.measurement(x[:pm.N_STATE], filt.k, filt.eps, filt.offsets) for x in states])
         d = np.where(valid, h - z, np.nan).reshape(len(log), 4, 3)[depth - depth[0] >= SKIP_MM]
-        return [_f(np.sqrt(np.nanmean(d[..., a] ** 2))) for a in range(3)]
+        return [finite_or_none(np.sqrt(np.nanmean(d[..., a] ** 2))) for a in range(3)]
 
     rows = []
     thesis = dataclasses.replace(sim.params, Qp=np.array(1e-2), Qm_mm2=np.array(1.0))
@@ -114,16 +109,16 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
         roll_w, _ = scores(wrong, late)
         rx, ry, rz = rmse(filt, states)
         rows.append({"method": name, "case": case, "sigma_mm": sigma, "repetition": rep, **sc,
-                     "convergence_mm": conv(roll), "steps_per_s": _f(sps),
+                     "convergence_mm": conv(roll), "steps_per_s": finite_or_none(sps),
                      "convergence_wrong_roll_mm": conv(roll_w), "rmse_x_mm": rx, "rmse_y_mm": ry,
                      "rmse_z_mm": rz, "defined_fraction": 1.0, "seconds_run": sec})
     g, sec, sps = timed(model.run_geometric, log, sim.params)
     mask = late & g.defined
     roll, sc = scores(g.track, mask)
     rows.append({"method": "geometric", "case": case, "sigma_mm": sigma, "repetition": rep, **sc,
-                 "convergence_mm": None, "steps_per_s": _f(sps),
+                 "convergence_mm": None, "steps_per_s": finite_or_none(sps),
                  "convergence_wrong_roll_mm": None, "rmse_x_mm": None, "rmse_y_mm": None, "rmse_z_mm": None,
-                 "defined_fraction": _f(g.defined[:, 0].mean()), "seconds_run": sec})
+                 "defined_fraction": finite_or_none(g.defined[:, 0].mean()), "seconds_run": sec})
     return rows
 
 

@@ -154,6 +154,15 @@ def add_directions(log: InsertionLog, truth: PoseTrack, sigma_deg: float = DEFAU
     return replace(log, directions=v)
 
 
+def sensor_rows(j: int, n_seg: int, with_dir: bool) -> np.ndarray:
+    """The measurement rows of sensor j (0-based) in the layout :func:`append_direction_rows`
+    makes: its position rows 3j..3j+2, then (``with_dir``) its axis rows 3N+3j..3N+3j+2."""
+    rows = [3 * j, 3 * j + 1, 3 * j + 2]
+    if with_dir:
+        rows += [3 * n_seg + 3 * j, 3 * n_seg + 3 * j + 1, 3 * n_seg + 3 * j + 2]
+    return np.array(rows)
+
+
 def append_direction_rows(log: InsertionLog, insertion_frame: np.ndarray, z: np.ndarray, valid: np.ndarray,
                           R_pos: np.ndarray, var_u: float):
     """The position measurements z ndarray(T, 3N), valid ndarray(T, 3N) with the log's 5-DoF

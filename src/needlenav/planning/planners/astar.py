@@ -134,10 +134,14 @@ class AStarPlanner:
 
     margin_mm: float | None = None  # None: the needle radius
     grid_mm: float = GRID_MM
-    engine: str = "auto"  # "auto" (= "numba") | "numba" | "scipy" (the Dijkstra reference)
+    engine: str = "numba"  # "numba" | "scipy" (the Dijkstra reference)
     shortcut: bool = True  # string-pull the lattice path (see module docstring)
     name: str = "astar"
     curvature_bounded: bool = False
+
+    def __post_init__(self):
+        if self.engine not in ("numba", "scipy"):
+            raise ValueError(f"astar: engine must be 'numba' or 'scipy', got {self.engine!r}")
 
     def plan(self, problem: PlanningProblem, rng=None) -> PathResult:
         t0 = time.perf_counter()
@@ -146,7 +150,7 @@ class AStarPlanner:
         lo, shape, grid, sc = _lattice(scene, h, r)
         t_grid = time.perf_counter() - t0
         margin = r if self.margin_mm is None else float(self.margin_mm)
-        engine = self._engine()
+        engine = self.engine
         for m in dict.fromkeys([margin, 0.0]):
             free = sc >= m
             try:
@@ -174,9 +178,6 @@ class AStarPlanner:
                               info={"margin_mm": m, "engine": engine, "lattice_nodes": int(free.sum()),
                                     "lattice_length_mm": float(cost), "vertices": len(path)})
         raise NoFeasiblePathError("astar: no lattice path")  # pragma: no cover - loop always returns or raises
-
-    def _engine(self) -> str:
-        return "scipy" if self.engine == "scipy" else "numba"
 
     def _search(self, problem, grid, free, shape, h, lo, engine):
         scene, r = problem.scene, problem.needle.radius_mm

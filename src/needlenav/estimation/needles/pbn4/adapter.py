@@ -17,11 +17,11 @@ from numba import njit
 
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.particle import matrix_sqrt
-from .. import five_dof as fd
 from ...filters.protocol import Prepared
+from .. import five_dof as fd
 from . import model as pm
 from .defaults import ADVANCE_REF_MM
-from .ekf import make_ekf, states_to_track, step
+from .ekf import advance_noise, make_ekf, states_to_track, step
 
 #: particles of the particle filter by default: the measurement kernel costs ~20 us per
 #: state (model.segment_point), so 1000 particles would cost ~50 ms per sample
@@ -102,17 +102,14 @@ class Pbn4Adapter:
 
     def Q_at(self, k):
         """Process noise of the prediction into row k (the EKF's ``q_for``)."""
-        return self.Qc + self._scale(k) * self.Qs
+        return advance_noise(self.Qs, self.Qc, self.dlr[k])
 
     def Q_sqrt_at(self, k):
         # Qs and Qc act on disjoint sets of states, so their square roots add
         return self.Ac + math.sqrt(self._scale(k)) * self.As
 
     def sensor_rows(self, j: int, with_dir: bool) -> np.ndarray:
-        rows = [3 * j, 3 * j + 1, 3 * j + 2]
-        if with_dir:
-            rows += [12 + 3 * j, 13 + 3 * j, 14 + 3 * j]
-        return np.array(rows)
+        return fd.sensor_rows(j, self.n_seg, with_dir)
 
     def F(self, x, k):
         return step(x, self.L[k], self.L[k - 1], self.dlr[k], self.k, self.eps)[1]

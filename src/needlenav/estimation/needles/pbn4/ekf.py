@@ -115,6 +115,13 @@ def step(x, l_new, l_old, dl_r, k, eps):
     return xn, F
 
 
+def advance_noise(Qs: np.ndarray, Qc: np.ndarray, dl_r: float) -> np.ndarray:
+    """Q of one prediction over a rear advance ``dl_r`` mm: ``Qc + max(dl_r, 0) / ADVANCE_REF_MM
+    Qs`` (``Qs``, ``Qc`` from :meth:`Pbn4EKF.split_q`; see DEFAULT_QP). :func:`_run` computes
+    the same inside its compiled loop."""
+    return Qc + max(dl_r, 0.0) / ADVANCE_REF_MM * Qs
+
+
 @njit(cache=True)
 def _run(x0, P0, Qs, Qc, R, dlr, Lnew, z, valid, k, eps, offsets, gate, skip_first, xs, stds, d2s):
     """The filter loop. ``x0`` has 15 states, or 16 with the common torsion rate
@@ -133,7 +140,7 @@ def _run(x0, P0, Qs, Qc, R, dlr, Lnew, z, valid, k, eps, offsets, gate, skip_fir
     for t in range(T):
         if t > 0:
             xn, F = step(x, Lnew[t], Lnew[t - 1], dlr[t], k, eps)
-            # process noise per 0.1 mm of the rear's advance (see DEFAULT_QP)
+            # process noise per 0.1 mm of the rear's advance (advance_noise, compiled)
             scale = max(dlr[t], 0.0) / ADVANCE_REF_MM
             for a in range(n):
                 for b in range(n):
@@ -245,8 +252,7 @@ class Pbn4EKF:
 
     def q_for(self, dl_r: float) -> np.ndarray:
         """The process noise of one prediction over a rear advance ``dl_r`` (mm)."""
-        Qs, Qc = self.split_q()
-        return Qc + max(dl_r, 0.0) / ADVANCE_REF_MM * Qs
+        return advance_noise(*self.split_q(), dl_r)
 
     # -- inputs -------------------------------------------------------------------------
     def inputs(self, log: InsertionLog):

@@ -20,8 +20,8 @@ from numba import njit
 
 from ...data import EstimationParams, InsertionLog, PoseTrack
 from ...filters.particle import matrix_sqrt
-from .. import five_dof as fd
 from ...filters.protocol import Prepared
+from .. import five_dof as fd
 from . import model as sm
 from .ekf import SpbnEKF, coupling_lags, coupling_row
 
@@ -107,10 +107,7 @@ class SpbnAdapter:
         return Prepared(z, valid, x0, P0, with_dir, False, log.lengths.min(axis=1))
 
     def sensor_rows(self, j: int, with_dir: bool) -> np.ndarray:
-        rows = [3 * j, 3 * j + 1, 3 * j + 2]
-        if with_dir:
-            rows += [6 + 3 * j, 7 + 3 * j, 8 + 3 * j]
-        return np.array(rows)
+        return fd.sensor_rows(j, self.n_seg, with_dir)
 
     def Q_at(self, k):
         return self.Q
