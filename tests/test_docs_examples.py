@@ -78,11 +78,12 @@ def test_readme_commands_run_in_order(tmp_path, monkeypatch):
         assert main(argv) == 0, " ".join(argv)
 
 
-def _dotted_names() -> list[tuple[str, str]]:
+def _mentions(pattern: re.Pattern) -> list[tuple[str, str]]:
+    """Every distinct match of ``pattern`` in the docs, with the first file that has it."""
     seen = {}
     for doc in DOCS:
-        for name in DOTTED.findall(doc.read_text()):
-            seen.setdefault(name, str(doc.relative_to(ROOT)))
+        for found in pattern.findall(doc.read_text()):
+            seen.setdefault(found, str(doc.relative_to(ROOT)))
     return sorted(seen.items())
 
 
@@ -101,19 +102,11 @@ def _resolves(name: str) -> bool:
     return False
 
 
-@pytest.mark.parametrize("name, doc", _dotted_names())
+@pytest.mark.parametrize("name, doc", _mentions(DOTTED))
 def test_dotted_name_in_docs_exists(name, doc):
     assert _resolves(name), f"{doc} mentions {name}, which does not import"
 
 
-def _source_paths() -> list[tuple[str, str]]:
-    seen = {}
-    for doc in DOCS:
-        for path in SOURCE_PATH.findall(doc.read_text()):
-            seen.setdefault(path, str(doc.relative_to(ROOT)))
-    return sorted(seen.items())
-
-
-@pytest.mark.parametrize("path, doc", _source_paths())
+@pytest.mark.parametrize("path, doc", _mentions(SOURCE_PATH))
 def test_source_path_in_docs_exists(path, doc):
     assert (ROOT / "src" / "needlenav" / path).is_file(), f"{doc} mentions {path}, which does not exist"
