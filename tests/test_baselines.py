@@ -1,4 +1,4 @@
-"""Baselines behind the planner interface: cardinal spline, RG-RRT, A*, ellipsoidal RRT*."""
+"""Baselines behind the planner interface: cardinal spline, A*, ellipsoidal RRT* (RG-RRT: test_rg_rrt.py)."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,6 @@ from needlenav.errors import BadInputError, NoFeasiblePathError
 from needlenav.geometry.cardinal_spline import CardinalSpline
 from needlenav.planning.planners.astar import AStarPlanner
 from needlenav.planning.planners.ellipsoidal import EllipsoidalPlanner, GrowingEllipsoid
-from needlenav.planning.planners.rg_rrt import RGRRTPlanner, arc_to, sample_arc
 from needlenav.planning.problem import NeedleSpec, PlanningProblem
 from needlenav.planning.registry import get_planner
 from needlenav.planning.rrt_star import TreeEvent
@@ -67,79 +66,6 @@ def test_cardinal_spline_of_collinear_points_is_straight_and_curvature_of_arc_is
 def test_cardinal_spline_refuses_bad_input(vertices, tension):
     with pytest.raises(BadInputError):
         CardinalSpline.through(np.array(vertices, float), tension)
-
-
-# ---------------------------------------------------------------- RG-RRT
-
-
-def test_arc_to_gives_curvature_length_and_reachability():
-    p = np.zeros((3, 3))
-    t = np.tile([1.0, 0, 0], (3, 1))
-    # q on a circle of radius 50 tangent to +x at the origin, quarter turn: (50, 50)
-    q = np.array([50.0, 50.0, 0.0])
-    reach, kappa, length = arc_to(p, t, q, kmax=0.05)
-    assert np.allclose(kappa, 1 / 50) and np.allclose(length, np.pi / 2 * 50) and reach.all()
-    reach, _, _ = arc_to(p, t, q, kmax=0.014)  # needs 0.02 > k_max
-    assert not reach.any()
-    reach, _, _ = arc_to(p, t, np.array([-10.0, 1.0, 0.0]), kmax=1.0)  # behind the node
-    assert not reach.any()
-
-
-def test_sample_arc_ends_at_the_sample_with_constant_curvature_and_reflected_heading():
-    p, t, q = np.zeros(3), np.array([1.0, 0, 0]), np.array([30.0, 5.0, 2.0])
-    pts, heading = sample_arc(p, t, q, 0.25)
-    assert np.allclose(pts[-1], q)
-    r = np.linalg.norm(np.diff(np.vstack([p, pts]), axis=0), axis=1)
-    assert r.max() <= 0.26
-    d = q / np.linalg.norm(q)
-    assert np.allclose(heading, 2 * (t @ d) * d - t)
-    # all points at the same distance from the arc centre
-    _, kappa, _ = arc_to(p[None], t[None], q, 1.0)
-    perp = q - (q @ t) * t
-    centre = perp / np.linalg.norm(perp) / kappa[0]
-    dist = np.linalg.norm(pts - centre, axis=1)
-    assert np.allclose(dist, 1 / kappa[0], atol=1e-6)
-
-
-def test_rg_rrt_straight_when_free_and_verified_around_an_obstacle():
-    free = box_scene()
-    res = RGRRTPlanner().plan(problem(free), 0)
-    assert verify_path(problem(free), res.points).ok
-    length = np.linalg.norm(np.diff(res.points, axis=0), axis=1).sum()
-    assert length == pytest.approx(np.linalg.norm(problem(free).target - problem(free).entry), rel=1e-6)
-
-    scene = box_scene(obstacle=lambda w: np.linalg.norm(w - [0, 3, 0], axis=1) < 3)
-    pb = problem(scene)
-    assert not verify_path(pb, np.linspace(pb.entry, pb.target, 200)).ok  # the straight path is blocked
-    found = 0
-    for seed in range(4):
-        try:
-            res = RGRRTPlanner().plan(pb, seed)
-        except NoFeasiblePathError:
-            continue
-        found += 1
-        assert verify_path(pb, res.points).ok
-        assert res.info["arcs"] >= 1
-    assert found >= 1
-
-
-def test_rg_rrt_same_seed_same_path_and_enclosed_target_fails():
-    scene = box_scene(obstacle=lambda w: np.linalg.norm(w - [0, 3, 0], axis=1) < 3)
-    a = RGRRTPlanner().plan(problem(scene), 3) if _solvable(scene, 3) else None
-    if a is not None:
-        b = RGRRTPlanner().plan(problem(scene), 3)
-        assert np.array_equal(a.points, b.points)
-    shell = box_scene(obstacle=lambda w: np.abs(np.linalg.norm(w - [18, 0, 0], axis=1) - 6) < 1.5)
-    with pytest.raises(NoFeasiblePathError):
-        RGRRTPlanner(max_samples=200).plan(problem(shell), 0)
-
-
-def _solvable(scene, seed):
-    try:
-        RGRRTPlanner().plan(problem(scene), seed)
-        return True
-    except NoFeasiblePathError:
-        return False
 
 
 # ---------------------------------------------------------------- A*

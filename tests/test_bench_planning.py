@@ -126,18 +126,20 @@ def test_a_killed_run_resumes_without_losing_or_repeating_jobs(small_scene, tmp_
 def test_full_run_writes_the_contract_files_and_the_thesis_tables(small_scene, tmp_path):
     out = tmp_path / "full"
     summary = run_planning_bench(out, quick=False, backend="process", workers=2,
-                                 methods=("ksv", "ellipsoidal", "rg-rrt", "astar"), max_entries=1,
+                                 methods=("ksv", "ksv-thesis", "ellipsoidal", "rg-rrt", "astar"), max_entries=1,
                                  queries=1, ksv_repetitions=2, **small_scene)
     with open(out / "results.csv", newline="") as fh:
         header = next(csv.reader(fh))
     assert tuple(header[: len(CSV_HEAD)]) == CSV_HEAD
     assert all(h.startswith("seconds_") for h in header[len(CSV_HEAD):]) and "seconds_total" in header
     data = json.loads((out / "summary.json").read_text())
-    assert set(data) == {"ksv", "ellipsoidal", "rg-rrt", "astar"} == set(summary)
+    assert set(data) == {"ksv", "ksv-thesis", "ellipsoidal", "rg-rrt", "astar"} == set(summary)
     for m in data.values():
         assert {"median", "q25", "q75", "failure_rate", "failure_rate_pooled", "seconds"} <= set(m)
+    assert data["astar"]["median"]["cost"] is None and data["astar"]["median"]["k_max_per_mm"] is None
     report = (out / "report.md").read_text()
-    for text in ("Fig. 3.7", "Table 3.2", "Table 3.3", "1.19", "33.7 %", "96.75", "Friedman", "KSV vs A*"):
+    for text in ("Fig. 3.7", "Table 3.2", "Table 3.3", "1.19", "33.7 %", "96.75", "Friedman", "KSV vs A*",
+                 "| ksv-thesis — thesis |", "not judged", "Which attempt of `ksv`", "paired F_cost difference"):
         assert text in report
     assert "Left to the full run" not in report  # Table 3.2 was run
     st = json.loads((out / "stats.json").read_text())

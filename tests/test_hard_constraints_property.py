@@ -9,10 +9,11 @@ inside the mask, an entry point on the mask's surface. Each planner's own output
 (``planner.plan``, before the pipeline's verification could filter anything) is checked
 by a verifier written here, independent of ``needlenav.planning.verify``:
 
-- the polyline through ``points``, sampled every 0.1 mm, has surface clearance >= 0 —
-  the clearance recomputed from the label map with ``scipy.ndimage.distance_transform_edt``
-  (voxel sizes as sampling, distance to the nearest obstacle voxel centre) and trilinear
-  interpolation (``scipy.ndimage.map_coordinates``, order 1);
+- the polyline through ``points``, sampled every 0.1 mm, has *exact* surface clearance >= 0 —
+  the distance to the nearest obstacle voxel centre recomputed from the label map by a
+  ``scipy.spatial.cKDTree`` over the world centres of *every* obstacle voxel (not the
+  package's boundary-voxel tree, and not the trilinear field, which overestimates between
+  centres);
 - every sample lies inside the grid and its nearest voxel is in the brain mask;
 - the path starts at the entry point and ends at the target;
 - curvature-bounded planners (ksv, ellipsoidal, rg-rrt): curvature <= k_max — along the
@@ -31,6 +32,7 @@ import functools
 import numpy as np
 import pytest
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from needlenav.errors import NoFeasiblePathError
 from needlenav.planning.problem import NeedleSpec, PlanningProblem
@@ -115,11 +117,10 @@ def densify(points: np.ndarray, step: float = 0.1) -> np.ndarray:
 
 
 def clearance_at(labels, affine, world_points) -> np.ndarray:
-    sizes = np.linalg.norm(affine[:3, :3], axis=0)
-    edt = ndimage.distance_transform_edt(labels == 0, sampling=sizes)
-    inv = np.linalg.inv(affine)
-    ijk = world_points @ inv[:3, :3].T + inv[:3, 3]
-    return ndimage.map_coordinates(edt, ijk.T, order=1, mode="nearest")
+    """Exact distance (mm) from each world point to the nearest obstacle voxel centre."""
+    ijk = np.argwhere(labels != 0)
+    centres = ijk @ affine[:3, :3].T + affine[:3, 3]
+    return cKDTree(centres).query(world_points)[0]
 
 
 def inside_mask(brain, affine, world_points) -> np.ndarray:
@@ -246,5 +247,12 @@ def test_the_verifier_here_catches_what_it_must():
     arc = np.c_[10 * np.cos(t), 10 * np.sin(t) + 5, np.full_like(t, 10.0)]  # curvature 0.1 > 0.05
     with pytest.raises(AssertionError, match="curvature"):
         check_path("t", Bounded, Result(arc), labels, brain, affine, needle, arc[0], arc[-1])
+    # passes 1.25 mm from the obstacle centre (1, -1, 1), inside a 2 mm cell where the trilinear
+    # field reads 1.54 mm: with a 1.4 mm needle radius the field says free, the exact distance not
+    graze = np.linspace([-15.0, 0.0, 0.0], [15.0, 0.0, 0.0], 121) + [0, -1.0 + 0.885, 1.0 + 0.885]
+    thick = NeedleSpec(kmax_per_mm=0.05, diameter_mm=2.8)
+    assert (clearance_at(labels, affine, densify(graze)) < thick.radius_mm).any()
+    with pytest.raises(AssertionError, match="surface clearance"):
+        check_path("t", Bounded, Result(graze), labels, brain, affine, thick, graze[0], graze[-1])
     ok = np.c_[20 * np.cos(t) - 10, 20 * np.sin(t) - 10, np.full_like(t, 10.0)]  # curvature 0.05 = k_max
     check_path("t", Bounded, Result(ok), labels, brain, affine, needle, ok[0], ok[-1])

@@ -88,4 +88,4 @@ def test_ompl_planners_say_the_extra_is_missing(monkeypatch):
             get_planner(name)
     from needlenav.bench.planning.jobs import METHODS, available_methods
 
-    assert available_methods(METHODS) == ["ksv", "ellipsoidal", "rg-rrt", "astar"]
+    assert available_methods(METHODS) == ["ksv", "ellipsoidal", "rg-rrt", "astar", "ksv-thesis"]

@@ -90,7 +90,7 @@ def test_metrics_of_a_straight_path():
     m = path_metrics(pb, straight(pb))
     assert m["normalized_length_pct"] == pytest.approx(0.0, abs=1e-9)
     assert m["k_max_per_mm"] == pytest.approx(0.0, abs=1e-9)
-    sc = SCENE.surface_clearance(straight(pb), 1.25)
+    sc = SCENE.surface_clearance(densify(straight(pb), 0.1), 1.25)  # exact, over the 0.1 mm polyline
     assert m["d_min_mm"] == pytest.approx(sc.min()) and m["d_mean_mm"] == pytest.approx(sc.mean())
     assert m["cost"] == pytest.approx(0.3 / (sc.min() + sc.mean()))
 

@@ -35,7 +35,8 @@ def scene(scene_paths):
 
 @pytest.fixture()
 def plan_dir(tmp_path, scene_paths, scene):
-    D.make_plan(tmp_path / "plan", scene_paths, clearance=scene.clearance.clearance)
+    D.make_plan(tmp_path / "plan", scene_paths,
+                clearance=lambda p: scene.clearance.exact_clearance(polyline.densify(p, 0.1)))  # as CONTRACTS §3
     return tmp_path / "plan"
 
 
@@ -129,9 +130,9 @@ def test_clearance_profile_matches_the_scene_and_its_minimum_is_d_min(plan_dir, 
     best = plan.best
     s = prof["s_clear"]
     assert np.all(np.diff(s) <= 0.1 + 1e-9) and abs(s[-1] - polyline.cumulative_length(best.points)[-1]) < 1e-9
-    expected = scene.clearance.clearance(best.points) - D.DIAMETER / 2
-    assert abs(float(np.min(prof["surface_clearance"])) - expected.min()) < 0.05
-    assert abs(float(np.min(prof["surface_clearance"])) - best.metrics["d_min_mm"]) < 0.05
+    expected = scene.surface_clearance(polyline.densify(best.points, 0.1), D.DIAMETER / 2)  # exact (CONTRACTS §2)
+    assert abs(float(np.min(prof["surface_clearance"])) - expected.min()) < 1e-6
+    assert abs(float(np.min(prof["surface_clearance"])) - best.metrics["d_min_mm"]) < 1e-6
 
 
 def test_curvature_profile_uses_the_nurbs_when_the_plan_has_one(tmp_path, scene_paths):

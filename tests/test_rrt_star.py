@@ -142,8 +142,11 @@ def test_compiled_and_numpy_free_space_tests_agree():
     f = FreeSpace(pb, margin_mm=1.0, slope=0.2)
     pts = np.random.default_rng(0).uniform(-2, 42, (3000, 3))
     reference = f.points_free_reference(pts)
-    sc = SCENE.surface_clearance(pts, pb.needle.radius_mm)
-    assert np.array_equal(reference, SCENE.inside_workspace(pts) & (sc >= f.required(pts)))
+    # interpolated field >= d_safe, and where the field may overestimate (below E) the exact check too
+    si = SCENE.interpolated_surface_clearance(pts, pb.needle.radius_mm)
+    sx = SCENE.surface_clearance(pts, pb.needle.radius_mm)
+    E = SCENE.clearance.overestimate_mm
+    assert np.array_equal(reference, SCENE.inside_workspace(pts) & (si >= f.required(pts)) & ((si >= E) | (sx >= 0)))
     assert reference.any() and (~reference).any()
     assert np.array_equal(f.points_free(pts), reference)
     assert np.array_equal(f.points_free(pts, f.required(pts)), reference)

@@ -128,15 +128,29 @@ def _masked_scene():
     return Scene.from_volumes(obstacles, brain)
 
 
-def test_is_free_is_inside_the_workspace_with_enough_surface_clearance():
+def test_is_free_is_inside_the_workspace_with_interpolated_margin_and_exact_clearance():
     scene = _masked_scene()
     pts = np.random.default_rng(3).uniform(-25, 25, (2000, 3))
-    sc = scene.surface_clearance(pts, 1.25)
+    exact = scene.surface_clearance(pts, 1.25)
+    interp = scene.interpolated_surface_clearance(pts, 1.25)
     inside = scene.inside_workspace(pts)
-    assert np.array_equal(scene.is_free(pts, 1.25), inside & (sc >= 0))
-    need = np.linspace(0.0, 2.0, len(pts))
-    assert np.array_equal(scene.is_free(pts, 1.25, need), inside & (sc >= need))
+    band = scene.clearance.overestimate_mm
+    for need in (0.0, np.linspace(0.0, 2.0, len(pts))):
+        expected = inside & (interp >= need) & ((interp >= band) | (exact >= 0))
+        got = scene.is_free(pts, 1.25, need)
+        assert np.array_equal(got, expected)
+        assert np.all(exact[got] >= 0)  # never accepts what the exact test rejects
     assert scene.is_free(pts, 1.25).any() and not scene.is_free(pts, 1.25).all()
+
+
+def test_scene_surface_clearance_is_the_exact_one_and_the_field_keeps_the_interpolated_one():
+    scene = _masked_scene()
+    pts = _free_points(np.random.default_rng(5), 300)
+    centres = scene.obstacles.world_coordinates(np.asarray(scene.obstacles.data) != 0)
+    brute = np.linalg.norm(pts[:, None] - centres[None], axis=-1).min(axis=1) - 1.25
+    assert np.allclose(scene.surface_clearance(pts, 1.25), brute, atol=1e-9)
+    assert np.allclose(scene.interpolated_surface_clearance(pts, 1.25), scene.clearance.clearance(pts) - 1.25)
+    assert np.max(np.abs(scene.interpolated_surface_clearance(pts, 1.25) - brute)) > 1e-3  # they differ
 
 
 def test_workspace_box_holds_exactly_the_mask_voxel_centres():

@@ -10,6 +10,9 @@ Timing is the caller's: ``timing_s["total"]`` is the wall time of ``planner.plan
 here, for a success and for a failure alike; a successful planner's own stage times
 (``raw_paths``, ``optimisation``, ...) are kept beside it. A planner that fails reports no
 stage times.
+
+A planner that is not curvature-bounded (A*) gets ``k_max_per_mm`` and ``cost`` = None
+("not judged", CONTRACTS §3): its polyline corners have no meaningful curvature.
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ def evaluate(problem: PlanningProblem, planner, rng: np.random.Generator,
     check = verify_path(problem, result.points, result.curve, check_curvature=planner.curvature_bounded)
     if not check.ok:
         return Evaluation(False, check.reason, failed_verification=True, timing_s=timing)
-    return Evaluation(True, points=np.asarray(result.points, float), curve=result.curve,
-                      metrics=path_metrics(problem, result.points, result.curve, cost), timing_s=timing,
-                      info=dict(result.info))
+    metrics = path_metrics(problem, result.points, result.curve, cost)
+    if not planner.curvature_bounded:  # A*: curvature and F_cost not judged, as in the thesis (CONTRACTS §3)
+        metrics.update(k_max_per_mm=None, cost=None)
+    return Evaluation(True, points=np.asarray(result.points, float), curve=result.curve, metrics=metrics,
+                      timing_s=timing, info=dict(result.info))

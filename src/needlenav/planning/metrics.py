@@ -3,7 +3,12 @@
 - ``length_mm``: length of the polyline through ``points`` (spacing <= 0.5 mm; for a
   NURBS its chord error is below 1e-4 mm);
 - ``normalized_length_pct`` l_hat = 100 (length - |TP - EP|) / |TP - EP|;
-- ``d_min_mm``, ``d_mean_mm``: minimum and mean surface clearance over ``points``;
+- ``d_min_mm``, ``d_mean_mm``: minimum and mean *exact* surface clearance
+  (``Scene.surface_clearance``: distance to the nearest obstacle voxel centre - needle
+  radius, CONTRACTS §2) over the polyline through ``points`` sampled every 0.1 mm
+  (:func:`~needlenav.geometry.polyline.densify`, the samples :func:`.verify.verify_path`
+  checks; the mean is over those samples, equally spaced within each segment), so d_min
+  is the margin the verification saw;
 - ``k_max_per_mm``: largest curvature of the curve (true curvature of the NURBS every
   0.1 mm; Menger curvature of the points for a planner without a curve);
 - ``cost``: F_cost,
@@ -34,7 +39,7 @@ import numpy as np
 
 from ..geometry import polyline
 from .problem import PlanningProblem
-from .verify import path_curvature
+from .verify import VERIFY_STEP_MM, path_curvature
 
 
 @dataclass(frozen=True)
@@ -53,8 +58,9 @@ def f_cost(d_min_mm: float, d_mean_mm: float, length_mm: float, l_min_mm: float,
 
 
 def _clearance_and_length(problem: PlanningProblem, pts: np.ndarray) -> tuple[float, float, float, float]:
-    """(d_min, d_mean, length, l_min) of a dense path ndarray(N,3), mm."""
-    sc = problem.scene.surface_clearance(pts, problem.needle.radius_mm)
+    """(d_min, d_mean, length, l_min) of a path ndarray(N,3), mm: exact surface clearances over
+    the polyline sampled every VERIFY_STEP_MM (0.1 mm)."""
+    sc = problem.scene.surface_clearance(polyline.densify(pts, VERIFY_STEP_MM), problem.needle.radius_mm)
     length = float(polyline.length(pts))
     l_min = float(np.linalg.norm(np.asarray(problem.target) - np.asarray(problem.entry)))
     return float(sc.min()), float(sc.mean()), length, l_min
@@ -62,7 +68,7 @@ def _clearance_and_length(problem: PlanningProblem, pts: np.ndarray) -> tuple[fl
 
 def path_cost(problem: PlanningProblem, points: np.ndarray, k_max_per_mm: float,
               weights: CostWeights = CostWeights()) -> float:
-    """F_cost of a dense path (ndarray(N,3)) for ``problem``: clearances over its points."""
+    """F_cost of a dense path (ndarray(N,3)) for ``problem``: exact clearances along it (0.1 mm)."""
     d_min, d_mean, length, l_min = _clearance_and_length(problem, np.asarray(points, dtype=float))
     return f_cost(d_min, d_mean, length, l_min, k_max_per_mm, problem.needle.kmax_per_mm, weights)
 

@@ -20,7 +20,8 @@ Steps (thesis Fig. 3.1):
 5. every returned path is verified again and measured (:func:`.evaluate.evaluate`:
    :func:`.verify.verify_path`, :func:`.metrics.path_metrics`) — a path that fails is a
    failure with its reason, never a candidate;
-6. candidates ranked by F_cost (ties: entry index), failures kept with their reasons.
+6. candidates ranked by F_cost (A*, whose cost is not judged: by length; ties: entry index),
+   failures kept with their reasons.
 
 Entry points run as jobs of :func:`needlenav.jobs.runner.run_jobs` (``serial`` for one
 worker, else ``process`` with forked workers that inherit the scene and build the planner
@@ -90,7 +91,7 @@ def check_query(scene, entry, target, needle: NeedleSpec, entry_radius_mm: float
         raise BadInputError(f"the target {_fmt(target)} lies outside the image volume")
     if not bool(scene.inside_workspace(target[None])[0]):
         raise BadInputError(f"the target {_fmt(target)} lies outside the brain mask")
-    sc = float(scene.surface_clearance(target[None], needle.radius_mm)[0])
+    sc = float(scene.surface_clearance(target[None], needle.radius_mm)[0])  # exact (CONTRACTS §2)
     if sc < 0:
         raise BadInputError(f"the target {_fmt(target)} has surface clearance {sc:.2f} mm < 0 "
                             f"(it is within {needle.radius_mm:g} mm, the needle radius, of an obstacle)")
@@ -172,7 +173,9 @@ def _assemble(scene, entry, target, needle, radius, planner, seed, eps, results,
         else:
             reason = f"verification failed: {ev.reason}" if ev.failed_verification else ev.reason
             fails.append(Failure(entry_index=i, entry=ep, reason=reason, timing_s=ev.timing_s))
-    cands.sort(key=lambda c: (c.metrics["cost"], c.entry_index))
+    # F_cost; a planner whose cost is not judged (A*) is ranked by length
+    cands.sort(key=lambda c: (c.metrics["cost"] if c.metrics["cost"] is not None else c.metrics["length_mm"],
+                              c.entry_index))
     vox = [float(v) for v in scene.obstacles.voxel_sizes]
     return Plan(
         query={"entry": [float(v) for v in entry], "entry_radius_mm": float(radius),

@@ -17,6 +17,7 @@ from .problem import Planner
 # package of the same name, or None)
 PLANNER_TABLE: dict[str, tuple[str, str, str | None]] = {
     "ksv": ("needlenav.planning.planners.ksv", "KSVPlanner", None),
+    "ksv-thesis": ("needlenav.planning.planners.ksv", "KSVThesisPlanner", None),
     "ellipsoidal": ("needlenav.planning.planners.ellipsoidal", "EllipsoidalPlanner", None),
     "rg-rrt": ("needlenav.planning.planners.rg_rrt", "RGRRTPlanner", None),
     "astar": ("needlenav.planning.planners.astar", "AStarPlanner", None),

@@ -3,8 +3,12 @@
 A path passes when
 - its ``points`` are finite, ndarray(N,3) with N >= 2, entry first and target last
   (within 1e-6 mm) and no two consecutive points more than 0.5 mm apart (plan.json);
-- the polyline through its points, sampled every 0.1 mm, has surface clearance >= 0 and
-  lies inside the workspace (brain mask, or the volume) everywhere;
+- the polyline through its points, sampled every 0.1 mm (:func:`~needlenav.geometry.polyline.densify`),
+  has *exact* surface clearance >= 0 — the distance to the nearest obstacle voxel centre
+  minus the needle radius (``Scene.surface_clearance``, a KD-tree over the boundary
+  obstacle voxels, :mod:`needlenav.scene.clearance`), not the interpolated field of the
+  searches, which may overestimate it by up to ~0.26 mm between voxel centres — and lies
+  inside the workspace (brain mask, or the volume) everywhere;
 - its curvature never exceeds k_max: for a curve (NURBS) the true curvature at parameters
   0.1 mm apart along it; for bare points the discrete (Menger) curvature of every three
   consecutive points, 4 area / (product of the sides), which is exact on circular arcs
@@ -69,7 +73,7 @@ def verify_path(problem: PlanningProblem, points: np.ndarray, curve=None, check_
     inside = problem.scene.inside_workspace(dense)
     if not inside.all():
         return Verification(False, f"path leaves the workspace at {_fmt(dense[np.argmin(inside)])}")
-    sc = problem.scene.surface_clearance(dense, problem.needle.radius_mm)
+    sc = problem.scene.surface_clearance(dense, problem.needle.radius_mm)  # exact (CONTRACTS §2)
     worst = int(np.argmin(sc))
     if sc[worst] < 0:
         return Verification(False, f"surface clearance {sc[worst]:.3f} mm < 0 at {_fmt(dense[worst])}")

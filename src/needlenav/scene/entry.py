@@ -132,7 +132,7 @@ def entry_points(scene, ep0, radius_mm: float, max_entries: int, needle_radius_m
         candidates = snapped[None, :]
     else:
         candidates = surface.points[surface.tree.query_ball_point(snapped, radius)]
-    free = candidates[scene.surface_clearance(candidates, needle_radius) >= 0]
+    free = candidates[scene.surface_clearance(candidates, needle_radius) >= 0]  # exact (CONTRACTS §2)
     if len(free) == 0:
         raise BadInputError(
             f"the entry area around {_fmt(snapped)} (radius {radius:g} mm) has no free surface point: "

@@ -412,5 +412,5 @@ def query_access(scene: Scene, query: dict, needle_radius_mm: float = 1.25, max_
     return QueryAccess(
         name=query["name"], entry_points=len(entries), straight_free=straight, arc_free=arcs,
         median_distance_mm=float(np.median(np.linalg.norm(entries - target, axis=1))),
-        target_clearance_mm=float(scene.clearance.clearance(target)),
+        target_clearance_mm=float(scene.clearance.exact_clearance(target[None])[0]),
     )

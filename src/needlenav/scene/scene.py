@@ -74,16 +74,42 @@ class Scene:
         return inside
 
     def surface_clearance(self, points: np.ndarray, needle_radius_mm: float) -> np.ndarray:
-        """Clearance minus needle radius at world points (mm)."""
+        """ndarray(...): the *exact* surface clearance (CONTRACTS §2) at world points
+        ndarray(...,3), mm: distance to the nearest obstacle voxel centre - needle radius
+        (:meth:`ClearanceField.exact_surface_clearance`). Verification, metrics, the target
+        and entry checks use this."""
+        return self.clearance.exact_surface_clearance(points, needle_radius_mm)
+
+    def interpolated_surface_clearance(self, points: np.ndarray, needle_radius_mm: float) -> np.ndarray:
+        """ndarray(...): the trilinearly interpolated surface clearance (for search only; it may
+        exceed the exact one by up to ``clearance.overestimate_mm`` between voxel centres)."""
         return self.clearance.surface_clearance(points, needle_radius_mm)
 
     def is_free(self, points: np.ndarray, needle_radius_mm: float, required_mm=0.0) -> np.ndarray:
-        """bool ndarray(...): inside the workspace with surface clearance >= ``required_mm``.
+        """bool ndarray(...): the searches' free test in NumPy (the reference of
+        :mod:`needlenav.planning.validity`'s compiled one).
 
-        With ``required_mm`` = 0 this is the hard constraint of CONTRACTS §2 at each point;
-        ``required_mm`` may be an array (a safety margin per point, planning.validity).
+        With s_i the interpolated and s_x the exact surface clearance and E the field's
+        overestimate bound, a point is free when
+
+            inside the workspace  and  s_i >= required  and  (s_i >= E  or  s_x >= 0).
+
+        ``required_mm`` (scalar or an array per point: the d_safe margin) is held against the
+        interpolated field, as the searches always did. The last term is the exact
+        certificate: s_i >= E already proves s_x >= 0 (s_x >= s_i - E), so only points with
+        s_i in the band below E need the exact distance. Hence a free point always has exact
+        surface clearance >= 0 (the hard constraint of CONTRACTS §2); where the field
+        underestimates (between obstacles) the test may reject a point the contract allows.
         """
-        return self.inside_workspace(points) & (self.surface_clearance(points, needle_radius_mm) >= required_mm)
+        points = np.asarray(points, dtype=float)
+        flat = points.reshape(-1, 3)
+        need = np.broadcast_to(np.asarray(required_mm, dtype=float), points.shape[:-1]).reshape(-1)
+        s_i = self.interpolated_surface_clearance(flat, needle_radius_mm)
+        free = self.inside_workspace(flat) & (s_i >= need)
+        band = free & (s_i < self.clearance.overestimate_mm)
+        if band.any():
+            free[band] = self.surface_clearance(flat[band], needle_radius_mm) >= 0
+        return free.reshape(points.shape[:-1])
 
     @functools.cached_property
     def workspace_box(self) -> tuple[np.ndarray, np.ndarray]:

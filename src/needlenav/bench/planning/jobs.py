@@ -36,7 +36,8 @@ from ...scene.loading import load_scene
 
 # the bench's methods, in the order that is part of every job's seed (never reorder)
 METHODS = ("ksv", "ellipsoidal", "rg-rrt", "astar", "ompl-rrtstar", "ompl-bitstar",
-           "ompl-informed-rrtstar", "ompl-vana")
+           "ompl-informed-rrtstar", "ompl-vana", "ksv-thesis")
+STRAIGHT_CHORD_TOLERANCE_MM = 1e-3  # a path no farther than this from the segment EP-TP is the straight chord
 OMPL_METHODS = tuple(m for m in METHODS if PLANNER_TABLE[m][2] == "ompl")
 KINDS = ("grid", "t32", "first")
 
@@ -100,8 +101,19 @@ def run_job(job: dict) -> dict:
         reason = f"verification: {ev.reason}" if ev.failed_verification else ev.reason
         record.update(success=False, reason=reason, metrics=None, seconds=ev.timing_s)
         return record
-    record.update(success=True, reason="", metrics=ev.metrics, seconds=ev.timing_s, info=_jsonable(ev.info))
+    record.update(success=True, reason="", metrics=ev.metrics, seconds=ev.timing_s, info=_jsonable(ev.info),
+                  straight_chord=is_straight_chord(ev.points))
     return record
+
+
+def is_straight_chord(points: np.ndarray) -> bool:
+    """Does the path lie on the segment from its first to its last point (within STRAIGHT_CHORD_TOLERANCE_MM)?"""
+    pts = np.asarray(points, float)
+    axis = pts[-1] - pts[0]
+    axis = axis / np.linalg.norm(axis)
+    rel = pts - pts[0]
+    off = rel - np.outer(rel @ axis, axis)
+    return bool(np.max(np.linalg.norm(off, axis=1)) <= STRAIGHT_CHORD_TOLERANCE_MM)
 
 
 def _jsonable(obj):

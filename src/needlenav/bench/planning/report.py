@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from ...io.atomic import atomic_path
-from .tables import failure_by_area, table_3_3_runs, values
+from .tables import ATTEMPT_GROUPS, failure_by_area, table_3_3_runs, values
 
 # Thesis values (Fig. 3.7 medians; Tables 3.2, 3.3).
-THESIS_FIG_3_7 = {
-    "ksv": {"normalized_length_pct": 1.19, "d_min_mm": 0.19, "d_mean_mm": 9.1, "k_max_per_mm": 6e-4,
+THESIS_FIG_3_7 = {  # the thesis's KSV is our ksv-thesis row; ksv is ours (KSV + chord + fallbacks)
+    "ksv-thesis": {"normalized_length_pct": 1.19, "d_min_mm": 0.19, "d_mean_mm": 9.1, "k_max_per_mm": 6e-4,
             "cost": 0.017, "failure_rate": 0.052},
     "rg-rrt": {"normalized_length_pct": 2.92, "d_min_mm": 0.63, "d_mean_mm": 6.06, "k_max_per_mm": 0.01,
                "cost": 0.35, "failure_rate": 0.337},
@@ -67,6 +67,51 @@ def write_figure(path: Path, records, methods) -> None:
 # ---------------------------------------------------------------- report.md
 
 
+def _verdicts(st, ref: str, others: list[str]) -> list[str]:
+    """One line per baseline: Wilcoxon on F_cost (entry points) and FR (areas), and the paired F_cost difference."""
+    lines = []
+    for o in others:
+        verdicts = []
+        for key in ("cost", "failure_rate"):
+            pr = next((x for x in st["metrics"][key].get(f"wilcoxon_{ref}_vs", []) if x["other"] == o), None)
+            if pr is None or pr["n"] < 2 or pr["p_bonferroni"] is None:
+                verdicts.append(f"{LABELS[key]}: not testable (n = {pr['n'] if pr else 0})")
+                continue
+            lower, higher = pr["median_reference"] < pr["median_other"], pr["median_reference"] > pr["median_other"]
+            sig = pr["p_bonferroni"] < 0.05
+            word = ("yes" if lower and sig else "lower but not significant" if lower
+                    else f"no — {o} is lower" + (" (significant)" if sig else "") if higher else "no difference")
+            verdicts.append(f"{LABELS[key]}: {word} ({ref} {_f(pr['median_reference'])} vs {_f(pr['median_other'])}, "
+                            f"p_bonf {_p(pr['p_bonferroni'])}, n = {pr['n']})")
+        pd = (st.get("paired_cost") or {}).get(ref, {}).get(o)
+        if pd and pd["n"]:
+            verdicts.append(f"paired F_cost difference {ref} − {o}: median {_f(pd['median_difference'])} "
+                            f"({'≤ 0: no worse' if pd['median_difference'] <= 0 else '> 0: worse'}), {ref} cheaper "
+                            f"on {_f(100 * pd['share_reference_lower'])} % of {pd['n']} shared points")
+        lines.append(f"- **{o}** — " + "; ".join(verdicts))
+    return lines
+
+
+def _attempt_table(attempts: dict, queries) -> list[str]:
+    """Which attempt of ``ksv`` solved each entry point, per entry area (tables.attempt_table)."""
+    if not attempts:
+        return []
+    groups = [g for _, g in ATTEMPT_GROUPS] + ["none"]
+    seen = [g for g in groups if any(g in c for c in attempts.values())]
+    seen += sorted({g for c in attempts.values() for g in c} - set(seen))
+    L = ["## Which attempt of `ksv` solved each entry point\n",
+         "KSV = Fig. 3.2's volume with margin (what `ksv-thesis` does first), KSV no margin (its retry), then ours: "
+         "straight chord (chosen on F_cost over the KSV's path, or when the KSV found none), free-heading arcs, "
+         "cubic C/S-curves, the ellipsoid; none = no verified path.\n",
+         "| entry area | " + " | ".join(seen) + " |", "|" + "---|" * (1 + len(seen))]
+    names = [q["name"] for q in queries if q["name"] in attempts]
+    for q in names:
+        L.append(f"| {q} | " + " | ".join(str(attempts[q].get(g, 0)) for g in seen) + " |")
+    L.append("| **all** | " + " | ".join(str(sum(attempts[q].get(g, 0) for q in names)) for g in seen) + " |")
+    L.append("")
+    return L
+
+
 def _f(v, digits=3) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
@@ -89,8 +134,14 @@ LABELS = {"normalized_length_pct": "l̂ [%]", "d_min_mm": "d_min [mm]", "d_mean_
 FIG_KEYS = ("k_max_per_mm", "d_min_mm", "d_mean_mm", "normalized_length_pct", "cost")
 
 
+def display_order(methods) -> list[str]:
+    """The report's method order: ours, the thesis's KSV, then the rest in bench order."""
+    first = [m for m in ("ksv", "ksv-thesis") if m in methods]
+    return first + [m for m in methods if m not in first]
+
+
 def render_report(config, queries, entries, summary, st, records) -> str:
-    methods = list(summary)
+    methods = display_order(list(summary))
     bounded = [m for m in methods if m != "astar"]
     wall = st.get("wall_time", {})
     n_entries = {q: len(v) for q, v in entries.items()}
@@ -111,9 +162,13 @@ def render_report(config, queries, entries, summary, st, records) -> str:
              "(the thesis's FR); pooled = share over all points. F_cost uses our weights (a = 0.3 mm, b = 1, c = 0.1, "
              "planning/metrics.py): it ranks methods within this run; the thesis's F_cost values are context, not a target.\n")
     L.append("## Fig. 3.7 — comparison of the curvature-bounded planners (and A* for reference)\n")
-    head = "| method | ok / points | FR | FR pooled | " + " | ".join(LABELS[k] for k in FIG_KEYS) + " |"
+    L.append("`ksv-thesis` is the thesis's planner (Fig. 3.2's volume with and without margin, nothing else) and "
+             "carries the thesis's row; `ksv` is ours: the same KSV, the exact straight chord as a candidate when it "
+             "is free, and the fallbacks of planning/planners/ksv.py when the KSV finds nothing. \"chord\" = share "
+             "of a method's paths that are the straight segment EP–TP (within 1e-3 mm).\n")
+    head = "| method | ok / points | FR | FR pooled | chord | " + " | ".join(LABELS[k] for k in FIG_KEYS) + " |"
     L.append(head)
-    L.append("|" + "---|" * (4 + len(FIG_KEYS)))
+    L.append("|" + "---|" * (5 + len(FIG_KEYS)))
     for m in methods:
         s = summary[m]
         rows = [r for r in records if r["kind"] == "grid" and r["method"] == m]
@@ -124,11 +179,15 @@ def render_report(config, queries, entries, summary, st, records) -> str:
             cells.append(f"{_f(med)} [{_f(a)}–{_f(b)}]" if med is not None else "–")
         fr = _f(100 * s["failure_rate"]) + " %" if s["failure_rate"] is not None else "–"
         frp = _f(100 * s["failure_rate_pooled"]) + " %" if s["failure_rate_pooled"] is not None else "–"
-        note = " (not judged on curvature; no FR comparison)" if m == "astar" else ""
-        L.append(f"| **{m}**{note} | {ok} / {len(rows)} | {fr} | {frp} | " + " | ".join(cells) + " |")
+        chord = s.get("straight_chord_share")
+        chord = _f(100 * chord) + " %" if chord is not None else "–"
+        if m == "astar":  # k_max and F_cost are not judged for A* (CONTRACTS §3)
+            cells = ["not judged" if k in ("k_max_per_mm", "cost") else c for k, c in zip(FIG_KEYS, cells)]
+        note = " (not judged on curvature or F_cost; no FR comparison)" if m == "astar" else ""
+        L.append(f"| **{m}**{note} | {ok} / {len(rows)} | {fr} | {frp} | {chord} | " + " | ".join(cells) + " |")
         if m in THESIS_FIG_3_7:
             t = THESIS_FIG_3_7[m]
-            L.append(f"| {m} — thesis | | {_f(100 * t['failure_rate'])} % | | "
+            L.append(f"| {m} — thesis | | {_f(100 * t['failure_rate'])} % | | | "
                      + " | ".join(_f(t[k]) for k in FIG_KEYS) + " |")
     L.append("")
     L.append("![Fig. 3.7 box plots](fig_3_7.png)\n")
@@ -136,33 +195,27 @@ def render_report(config, queries, entries, summary, st, records) -> str:
     L.append("Friedman over the thesis's three methods (KSV, ellipsoidal, RG-RRT) and over all curvature-bounded "
              "methods, on the entry points where every method in the test has a path (FR: on entry areas); post-hoc "
              "two-sided Wilcoxon KSV vs each method on the points both solved, p × (number of comparisons).\n")
-    others = [m for m in bounded if m != "ksv"]
-    L.append("| metric | Friedman (thesis 3) p [n] | Friedman (all) p [n] | " + " | ".join(f"KSV vs {o}: p_bonf [n]" for o in others) + " |")
-    L.append("|" + "---|" * (3 + len(others)))
+    refs = [m for m in ("ksv", "ksv-thesis") if m in bounded]
+    others = [m for m in bounded if m not in refs]
+    L.append("| metric | Friedman (thesis 3) p [n] | Friedman (all) p [n] | "
+             + " | ".join(f"{r} vs {o}: p_bonf [n]" for r in refs for o in others) + " |")
+    L.append("|" + "---|" * (3 + len(refs) * len(others)))
     for key in FIG_KEYS + ("failure_rate",):
         e = st["metrics"].get(key, {})
         ft, fa = e.get("friedman_thesis_methods"), e.get("friedman_all_curvature_bounded")
         cells = [f"{_p(ft['p'])} [{ft['n']}]" if ft else "–", f"{_p(fa['p'])} [{fa['n']}]" if fa else "–"]
-        for o in others:
-            pr = next((x for x in e.get("wilcoxon_ksv_vs", []) if x["other"] == o), None)
-            cells.append(f"{_p(pr['p_bonferroni'])} [{pr['n']}]" if pr else "–")
+        for r in refs:
+            for o in others:
+                pr = next((x for x in e.get(f"wilcoxon_{r}_vs", []) if x["other"] == o), None)
+                cells.append(f"{_p(pr['p_bonferroni'])} [{pr['n']}]" if pr else "–")
         L.append(f"| {LABELS[key]} | " + " | ".join(cells) + " |")
     L.append("")
-    L.append("### Does KSV beat every curvature-bounded baseline on F_cost and FR (p < 0.05)?\n")
-    for o in others:
-        verdicts = []
-        for key in ("cost", "failure_rate"):
-            pr = next((x for x in st["metrics"][key].get("wilcoxon_ksv_vs", []) if x["other"] == o), None)
-            if pr is None or pr["n"] < 2 or pr["p_bonferroni"] is None:
-                verdicts.append(f"{LABELS[key]}: not testable (n = {pr['n'] if pr else 0})")
-                continue
-            better = pr["median_reference"] < pr["median_other"]
-            sig = pr["p_bonferroni"] < 0.05
-            word = "yes" if better and sig else ("lower but not significant" if better else "no")
-            verdicts.append(f"{LABELS[key]}: {word} (KSV {_f(pr['median_reference'])} vs {_f(pr['median_other'])}, "
-                            f"p_bonf {_p(pr['p_bonferroni'])}, n = {pr['n']})")
-        L.append(f"- **{o}** — " + "; ".join(verdicts))
-    L.append("")
+    for r in refs:
+        whose = "the thesis's KSV" if r == "ksv-thesis" else "ours"
+        L.append(f"### Does `{r}` ({whose}) beat every curvature-bounded baseline on F_cost and FR (p_bonf < 0.05)?\n")
+        L.extend(_verdicts(st, r, others))
+        L.append("")
+    L.extend(_attempt_table(st.get("ksv_attempts") or {}, queries))
     a = st["astar_vs_ksv"]
     L.append("## KSV vs A* length (all entry points both solved)\n")
     L.append(f"Median length ratio KSV / A* = {_f(a['median_length_ratio_ksv_over_astar'], 4)} "
@@ -220,7 +273,7 @@ def render_report(config, queries, entries, summary, st, records) -> str:
     for r in records:
         if r["kind"] == "grid":
             by_point.setdefault((r["query"], r["entry_index"]), {})[r["method"]] = r["success"]
-    ksv_missed = {k: [m for m, ok in d.items() if ok and m not in ("ksv", "astar")]
+    ksv_missed = {k: [m for m, ok in d.items() if ok and m not in ("ksv", "ksv-thesis", "astar")]
                   for k, d in by_point.items() if d.get("ksv") is False}
     if ksv_missed:
         found = {k: v for k, v in ksv_missed.items() if v}

@@ -23,6 +23,8 @@ from ...planning.plan import METRIC_KEYS
 from .. import stats
 from .jobs import OMPL_METHODS
 
+REFERENCES = ("ksv", "ksv-thesis")  # ours and the thesis's planner, each compared with every baseline
+
 CSV_HEAD = ("method", "query", "entry_index", "entry_x", "entry_y", "entry_z", "success") + METRIC_KEYS
 
 
@@ -44,7 +46,7 @@ def results_csv(records: list[dict]) -> str:
         m = r["metrics"] or {}
         row = [r["method"], r["query"], r["entry_index"], *[f"{v:.6f}" for v in r["entry"]],
                "true" if r["success"] else "false"]
-        row += [f"{m[k]:.6g}" if k in m else "" for k in METRIC_KEYS]
+        row += [f"{m[k]:.6g}" if m.get(k) is not None else "" for k in METRIC_KEYS]
         row += [f"{r['seconds'][c[8:]]:.6g}" if c[8:] in r["seconds"] else "" for c in sec_cols]
         w.writerow(row)
     return buf.getvalue()
@@ -62,7 +64,7 @@ def summarise(records: list[dict], methods: list[str]) -> dict:
             per_area.setdefault(r["query"], []).append(not r["success"])
         med, q25, q75 = {}, {}, {}
         for k in METRIC_KEYS:
-            vals = np.array([r["metrics"][k] for r in ok], float)
+            vals = np.array([r["metrics"][k] for r in ok if r["metrics"][k] is not None], float)
             med[k] = float(np.median(vals)) if len(vals) else None
             q25[k] = float(np.percentile(vals, 25)) if len(vals) else None
             q75[k] = float(np.percentile(vals, 75)) if len(vals) else None
@@ -71,14 +73,15 @@ def summarise(records: list[dict], methods: list[str]) -> dict:
         out[m] = {"median": med, "q25": q25, "q75": q75,
                   "failure_rate": float(np.median([np.mean(v) for v in per_area.values()])) if per_area else None,
                   "failure_rate_pooled": float(np.mean([not r["success"] for r in rows])) if rows else None,
+                  "straight_chord_share": float(np.mean([bool(r.get("straight_chord")) for r in ok])) if ok else None,
                   "seconds": secs}
     return out
 
 
 def values(records, method: str, key: str) -> dict:
-    """{(query, entry_index): value} for successful grid rows of ``method``."""
+    """{(query, entry_index): value} for successful grid rows of ``method`` (metrics not judged left out)."""
     return {(r["query"], r["entry_index"]): r["metrics"][key] for r in records
-            if r["kind"] == "grid" and r["method"] == method and r["success"]}
+            if r["kind"] == "grid" and r["method"] == method and r["success"] and r["metrics"][key] is not None}
 
 
 def failure_by_area(records, method: str) -> dict:
@@ -104,15 +107,53 @@ def compute_stats(records: list[dict], methods: list[str]) -> dict:
             entry["friedman_thesis_methods"] = stats.friedman(vals, thesis_trio).__dict__
         if len(bounded) >= 3:
             entry["friedman_all_curvature_bounded"] = stats.friedman(vals, bounded).__dict__
-        if "ksv" in bounded:
-            entry["wilcoxon_ksv_vs"] = [p.__dict__ for p in
-                                        stats.posthoc_wilcoxon(vals, "ksv", [m for m in bounded if m != "ksv"])]
+        for ref in REFERENCES:
+            if ref in bounded:
+                entry[f"wilcoxon_{ref}_vs"] = [p.__dict__ for p in stats.posthoc_wilcoxon(
+                    vals, ref, [m for m in bounded if m not in REFERENCES])]
         res["metrics"][key] = entry
+    res["paired_cost"] = {ref: _paired_differences(records, ref, [m for m in bounded if m not in REFERENCES])
+                          for ref in REFERENCES if ref in bounded}
+    res["ksv_attempts"] = attempt_table(records, "ksv")
     res["astar_vs_ksv"] = _astar_vs_ksv(records)
     res["table_3_2"] = _table_3_2(records)
     res["table_3_3"] = _table_3_3(records)
     res["first_feasible"] = _first_feasible(records, methods)
     return res
+
+
+def _paired_differences(records, reference: str, others: list[str]) -> dict:
+    """F_cost of ``reference`` minus each other method's, on the entry points both solved:
+    {other: {"n", "median_difference", "share_reference_lower"}} (negative: the reference is cheaper)."""
+    ref = values(records, reference, "cost")
+    out = {}
+    for o in others:
+        other = values(records, o, "cost")
+        common = sorted(set(ref) & set(other))
+        d = np.array([ref[c] - other[c] for c in common])
+        out[o] = {"n": len(common), "median_difference": float(np.median(d)) if len(d) else None,
+                  "share_reference_lower": float(np.mean(d < 0)) if len(d) else None}
+    return out
+
+
+# the attempt of the KSV planner (planners/ksv.py) that solved an entry point, by the start of its label
+ATTEMPT_GROUPS = (("straight chord", "straight chord"), ("ksv, no margin", "KSV no margin"), ("ksv", "KSV"),
+                  ("free-heading arcs", "arcs"), ("cubic", "cubics"), ("ellipsoid", "ellipsoid"))
+
+
+def attempt_group(label: str) -> str:
+    return next((name for prefix, name in ATTEMPT_GROUPS if label.startswith(prefix)), label)
+
+
+def attempt_table(records, method: str) -> dict:
+    """{query: {attempt group: count}} of ``method``'s grid rows ("none": no verified path)."""
+    out: dict = {}
+    for r in records:
+        if r["kind"] == "grid" and r["method"] == method:
+            group = attempt_group(r.get("info", {}).get("attempt", "?")) if r["success"] else "none"
+            counts = out.setdefault(r["query"], {})
+            counts[group] = counts.get(group, 0) + 1
+    return out
 
 
 def _astar_vs_ksv(records) -> dict:
@@ -156,13 +197,15 @@ def _table_3_2(records) -> dict | None:
 
 
 def raw_path_seconds(record) -> float | None:
-    """A run's raw-path search time for Table 3.3: the planner's ``raw_paths`` stage time when it
+    """A run's raw-path search time for Table 3.3: the first attempt's raw-path search
+    (``raw_paths_first_attempt``, the KSV planner) or the planner's ``raw_paths`` stage time when it
     reports one; a planner that fails reports no stage times, so a failed run counts with the
     total time of its planner call as the bench measured it (the search and whatever followed
     it before the planner gave up: an upper bound)."""
     seconds = record["seconds"]
-    if "raw_paths" in seconds:
-        return seconds["raw_paths"]
+    for stage in ("raw_paths_first_attempt", "raw_paths"):  # the KSV's retries are not Table 3.3's search
+        if stage in seconds:
+            return seconds[stage]
     return None if record["success"] else seconds["total"]
 
 
@@ -222,6 +265,6 @@ def table_3_2_csv(records) -> str:
         if r["kind"] == "t32" or (is_astar_ref and any(x["kind"] == "t32" and x["query"] == r["query"] for x in records)):
             m = r["metrics"] or {}
             w.writerow([r["method"], r["rep"], "true" if r["success"] else "false"]
-                       + [f"{m[k]:.6g}" if k in m else "" for k in METRIC_KEYS] + [f"{r['seconds']['total']:.6g}"])
+                       + [f"{m[k]:.6g}" if m.get(k) is not None else "" for k in METRIC_KEYS] + [f"{r['seconds']['total']:.6g}"])
     return buf.getvalue()
 

@@ -219,7 +219,7 @@ def _lattice(scene, h: float, r: float):
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     inside = scene.inside_workspace(grid)
     sc = np.full(len(grid), -np.inf)
-    sc[inside] = scene.surface_clearance(grid[inside], r)
+    sc[inside] = scene.interpolated_surface_clearance(grid[inside], r)  # search lattice; nodes are checked exactly
     for arr in (grid, sc):
         arr.setflags(write=False)
     return lo, shape, grid, sc

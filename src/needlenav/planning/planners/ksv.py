@@ -26,6 +26,20 @@ C- and S-curves (:func:`bezier_raw_paths`), then the fallback ellipsoid, each wi
 without margins. The attempt
 that succeeded is in ``PathResult.info["attempt"]``; the KSV then has only narrowed the
 first search, as the issue asks, and correctness still comes from verification.
+
+The straight chord (ours, not the thesis's): when the straight segment EP -> TP verifies
+(CONTRACTS §2, margin 0), it is a candidate of its own — the degree-1 NURBS through EP and
+TP, whose curvature is exactly 0 (a NURBS fitted to a raw path keeps a little curvature and
+loses F_cost to the line it approximates). It competes on F_cost with the path of the KSV
+attempts (with and without margin); the wider fallbacks run only when neither exists, since
+the chord already is a feasible path. ``info["attempt"]`` is then ``"straight chord"``.
+
+:class:`KSVThesisPlanner` (``ksv-thesis``) is the thesis's planner alone: Fig. 3.2's volume
+with and without margin, no chord, no fallback (and no path when |TP - EP| >= sqrt(8) r,
+where Fig. 3.2 cannot be drawn; the thesis notes that this needs |TP - EP| > 202 mm).
+
+Timing: ``raw_paths``/``optimisation`` sum over every attempt; ``raw_paths_first_attempt``
+is the raw-path search of the first attempt alone (what Table 3.3 times).
 """
 
 from __future__ import annotations
@@ -39,6 +53,7 @@ import numpy as np
 from ...errors import NoFeasiblePathError
 from ...geometry import polyline
 from ...geometry.frames import chord_frame
+from ...geometry.nurbs import NurbsCurve
 from ..eop import EOPParams, optimise_raw_path_all
 from ..metrics import CostWeights, path_metrics
 from ..problem import PathResult, PlanningProblem
@@ -207,23 +222,52 @@ class KSVPlanner:
                     _Attempt(ellipsoid, *low, "ellipsoid after ksv failure, no margin")]
         return out
 
+    offers_chord = True  # the straight chord as a candidate of its own (module docstring)
+    n_ksv_attempts = 2  # the KSV with and without margin: the attempts the chord competes with
+
     def plan(self, problem: PlanningProblem, rng) -> PathResult:
         rng = np.random.default_rng(rng)
         t0, c0 = time.perf_counter(), time.process_time()
         # wall seconds per stage, and CPU seconds (which a busy shared machine does not inflate)
         timing = {"raw_paths": 0.0, "optimisation": 0.0, "cpu_raw_paths": 0.0, "cpu_optimisation": 0.0}
+        chord = self.straight_chord(problem) if self.offers_chord else None
         reasons = []
-        for attempt in self.attempts(problem):
+        for i, attempt in enumerate(self.attempts(problem)):
+            if chord is not None and i >= self.n_ksv_attempts:
+                break
             result, why = self._try(problem, attempt, rng, timing)
+            if i == 0:
+                timing["raw_paths_first_attempt"] = timing["raw_paths"]
             if result is not None:
-                timing["total"] = time.perf_counter() - t0
-                timing["cpu_total"] = time.process_time() - c0
-                result.timing_s.update(timing)
-                if reasons:
-                    result.info["earlier_attempts"] = reasons
-                return result
+                if chord is not None and chord.info["cost"] <= result.info["cost"]:
+                    chord.info["ksv_attempt_cost"] = result.info["cost"]
+                    result = chord
+                return self._finish(result, reasons, timing, t0, c0)
             reasons.append(f"{attempt.label}: {why}")
+        if chord is not None:
+            return self._finish(chord, reasons, timing, t0, c0)
         raise NoFeasiblePathError("; ".join(reasons))
+
+    @staticmethod
+    def _finish(result: PathResult, reasons, timing, t0, c0) -> PathResult:
+        timing["total"] = time.perf_counter() - t0
+        timing["cpu_total"] = time.process_time() - c0
+        result.timing_s.update(timing)
+        if reasons:
+            result.info["earlier_attempts"] = reasons
+        return result
+
+    def straight_chord(self, problem: PlanningProblem) -> PathResult | None:
+        """The segment EP -> TP as a degree-1 NURBS (curvature exactly 0) when it verifies, else None."""
+        entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
+        curve = NurbsCurve.clamped(np.stack([entry, target]), degree=1)
+        points = curve.resample(self.params.output_spacing_mm)
+        points[0], points[-1] = entry, target
+        if not verify_path(problem, points, curve).ok:
+            return None
+        m = path_metrics(problem, points, curve, self.params.cost)
+        return PathResult(points=points, curve=curve, timing_s={},
+                          info={"attempt": "straight chord", "cost": m["cost"]})
 
     def _try(self, problem, attempt: _Attempt, rng, timing) -> tuple[PathResult | None, str]:
         p = self.params
@@ -275,7 +319,23 @@ class KSVPlanner:
             return None, (f"{len(raws)} raw paths, {n_feasible} with a feasible NURBS, "
                           f"{n_rejected} rejected by verification")
         points, curve, m, n_vertices = best
-        info = {"attempt": attempt.label, "search_volume": region_text, "raw_paths": len(raws),
+        info = {"attempt": attempt.label, "cost": m["cost"], "search_volume": region_text, "raw_paths": len(raws),
                 "optimised": len(chosen), "free_grid_samples": n_grid, "raw_path_vertices": n_vertices,
                 "rejected_by_verification": n_rejected}
         return PathResult(points=points, curve=curve, timing_s={}, info=info), ""
+
+
+class KSVThesisPlanner(KSVPlanner):
+    """``ksv-thesis``: Fig. 3.2's volume, with and without margin, and nothing else (module docstring)."""
+
+    name = "ksv-thesis"
+    offers_chord = False
+
+    def attempts(self, problem: PlanningProblem) -> list[_Attempt]:
+        p = self.params
+        entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
+        ksv = KinematicSearchVolume.build(entry, target, problem.needle.kmax_per_mm)
+        if ksv is None:
+            raise NoFeasiblePathError("ksv-thesis: |TP - EP| >= sqrt(8)/k_max, Fig. 3.2's search volume does not exist")
+        return [_Attempt(ksv, p.search_margin_mm, p.eop_margin_mm, "ksv"),
+                _Attempt(ksv, p.fallback_margin_mm, p.fallback_margin_mm, "ksv, no margin")]

@@ -1,40 +1,81 @@
-"""RG-RRT: reachability-guided RRT with circular-arc edges (Patil & Alterovitz 2010).
+"""RG-RRT: reachability-guided RRT with circular-arc edges (Patil & Alterovitz, BioRob 2010).
 
-The baseline of thesis §2.3.3 / §3.2.2 / §3.4.2. The tree grows from the entry point EP; a
-node is a pose (position p, unit heading t). An edge from a node to a sample q is the
-circular arc that leaves p tangent to t and passes through q. With d = q - p, its
-curvature and length are
+The baseline of thesis §2.3.3 / §3.2.2 / §3.4.2 (Fig. 3.7). An RRT in the needle's state
+space: a node is a pose (position p, unit heading t) — with a duty-cycled needle the roll
+only picks the plane of the next arc, so (p, t) is all the tree has to remember. The root
+is the entry pose (EP, t₀); every edge, the root's included, is the constant-curvature arc
+that leaves its node tangent to the node's heading and ends at the sample q. With
+d = q − p, its curvature and length are
 
     κ(q) = 2 ‖d − (d·t) t‖ / ‖d‖²,        L(q) = 2 φ / κ  with φ = ∠(t, d)   (L = ‖d‖ if κ = 0)
 
 (the chord d subtends the angle 2φ at the centre), and the heading at q is t reflected in
-the chord: t_q = 2 (t·d̂) d̂ − t.
+the chord: t_q = 2 (t·d̂) d̂ − t. So the tree is tangent-continuous by construction and
+every edge has constant curvature ≤ k_max in its own plane.
 
-Reachability guidance: the reachable set of a node is R(p, t) = {q : d·t > 0, κ(q) ≤ k_max}
-(forward arcs of curvature within the needle's). A sample is connected to the node that
-reaches it with the shortest arc (L); a sample outside every node's reachable set is not
-connected to any (it is dropped, which is the reachability-guided rejection). There is no
-maximum edge length (thesis §3.4.2). The TP is offered as the sample with probability
-10 %; at most 1000 samples are drawn; the first arc that reaches TP with clearance ends the
-search (RG-RRT is an RRT, not an RRT*).
+Reachability guidance (Patil & Alterovitz's distance metric): the reachable set of a node
+is R(p, t) = {q : d·t > 0, κ(q) ≤ k_max} — the forward points outside the spindle torus
+swept by the circles of radius 1/k_max tangent to t. The distance from a node to q is the
+arc length L(q) when q ∈ R(p, t) and ∞ otherwise; a sample is connected to its nearest node
+in that metric, and a sample that no node reaches is rejected (it costs one sample of the
+budget). There is no maximum edge length (thesis §3.4.2: "No maximum Euclidean distance is
+considered for arc reachability in the RG-RRT"): the edge is the whole arc to q. As in any
+RRT, an edge that collides is dropped (the sample is spent) and no other node is tried.
 
-Choices the thesis leaves open:
-- the root has no fixed heading: the needle may be inserted in any direction within
-  θ ∈ [−π/2, π/2] of EP→TP (thesis §3.3.2), so EP connects to a sample in that half-space by
-  a straight segment, which fixes the child's heading along it. (A root heading fixed along
-  EP→TP was tried: it rules out the single tilted arc that avoids an obstacle on the axis,
-  and failed on every seed of a sphere-on-axis test.);
-- when TP is the sample, every node that reaches it is tried in order of path length until
-  one arc is free (for other samples the best 8), since reaching TP exactly is the rare
-  event that ends the search.
-- samples are uniform in the axis-aligned bounding box of the workspace mask, kept when they
-  lie in the workspace with surface clearance ≥ 0 (Patil & Alterovitz sample the workspace);
-- an arc is accepted when the polyline the path will carry for it (its points every 0.5 mm)
-  has surface clearance ≥ 0 and stays in the workspace at samples every 0.1 mm — the
-  verification of CONTRACTS §2 itself. (Checking the arc every 0.25 mm let a chord graze a
-  mask voxel's corner unseen: a returned path then failed the verification.)
+The goal: TP is offered as the sample with probability 10 % (thesis §3.4.2, all methods);
+it is reached when TP lies in the reachable set of its nearest node and that arc is free —
+the arc then ends exactly at TP (a point target, where the paper has a goal region). The
+first such arc ends the search (RG-RRT is an RRT, not an RRT*): the path is not optimised.
 
-The returned path is tangent-continuous with piece-wise constant curvature ≤ k_max.
+The root heading (the paper roots the tree at a given start configuration; the thesis's
+queries give EP and TP only): t₀ is drawn once per run, uniformly by solid angle in the cone
+of half-angle α about the EP→TP axis u, with
+
+    sin α = min(1, k_max ‖TP − EP‖ / 2).
+
+That is the thesis's insertion range θ ∈ [−π/2, π/2] about EP→TP (§3.3.2, the KSV's
+"feasible space": the tip "can be oriented at any θ ... without preventing the possibility
+for the needle tip to reach the TP"), kept to the headings that do not prevent it: for a
+heading at angle θ from u, κ(TP) = 2 sin θ / ‖TP − EP‖, so TP lies in the root's reachable set
+exactly when θ ≤ α; from a heading outside the cone TP lies inside the root's torus, which
+forward arcs leave only by looping around (far longer than the thesis's paths, and "not
+considered as far-fetched" there). It is uniform on the θ-range conditioned on that. (The
+EP→TP axis itself was rejected: on it TP is on the root's heading line, so every free chord
+is returned as a zero-curvature root arc — the straight chord, which the thesis's RG-RRT
+never was: median k_max 0.01 mm⁻¹, l̂ 2.92 %. For a heading uniform in this cone the single
+root arc to TP has median θ with cos θ = (1 + cos α)/2; at the thesis's median ‖TP − EP‖ of
+78 mm and k_max 0.014 mm⁻¹ that is θ ≈ 23°, κ ≈ 0.010 mm⁻¹ and L/D − 1 = θ/sin θ − 1 ≈ 2.8 %.)
+The straight chord can occur only as a zero-curvature arc (probability 0 for the root).
+A start pose must let the needle in: the heading is redrawn (from the same generator, at most
+100 draws, then the last is kept) while the straight lead of ℓ₀ mm along it is not free, with
+ℓ₀² k_max / 2 = 0.1 mm (ℓ₀ = 3.8 mm at 0.014 mm⁻¹): every root arc stays within the
+verification step (0.1 mm) of that lead, so a blocked lead leaves the tree almost no edge
+and the run would be spent on a start no surgeon would choose (entry points on the built-in
+brain lie on the cortex next to obstacles, often with surface clearance of a few tenths of
+a millimetre: at one of L1's, 54 % of the cone's headings are blocked within 5 mm).
+So the heading is uniform on the cone's headings whose lead is free. ``root_lead_mm = 0``
+turns this off (the plain draw).
+
+Other choices the thesis and the paper leave open:
+- samples are uniform in the axis-aligned bounding box of the workspace and redrawn until
+  one is free (in the workspace with surface clearance ≥ 0), like drawing from the thesis's
+  grid of brain points; the budget counts those free samples and the goal samples
+  (``max_samples`` = 1000, the thesis's "upper limit of 1000 samples ... for all
+  algorithms"). A box with no free point in 100 000 draws ends the search;
+- collisions use :class:`~needlenav.planning.validity.FreeSpace` (margin 0, the contract
+  test) on the polyline the path will carry for the arc — its points at most 0.5 mm apart
+  (equal angle steps) — sampled every 0.1 mm, which is the verification of CONTRACTS §2;
+- the returned points carry Menger curvature exactly κ inside an arc; at a join the
+  triangle (last point before the node, the node, first point after) mixes two arcs, so an
+  edge is also accepted only when that triangle's Menger curvature is ≤ k_max (first-order
+  it is a weighted mean of the two curvature vectors, so this rarely bites). Then the
+  verification's Menger test passes by construction.
+
+What it gives (built-in brain, the bench's 10 queries x 20 entry points, k_max 0.014 mm⁻¹):
+the root is nearly always the node nearest TP that reaches it (other nodes' headings, set by
+arcs to random samples, seldom point at TP within κ ≤ k_max), so 80 of 82 paths were the
+single root arc: median k_max 0.0095 mm⁻¹, l̂ 1.9 %, FR 57.5 % (median over areas; thesis
+0.01 mm⁻¹, 2.92 %, 33.7 %), no straight chord, ~0.9 s per entry point.
 """
 
 from __future__ import annotations
@@ -45,18 +86,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ...geometry.frames import chord_axis
-from ...geometry.polyline import densify
+from ...geometry.frames import chord_frame
+from ...geometry.polyline import densify, triangle_curvature
 from ..problem import PathResult, PlanningProblem
+from ..validity import FreeSpace
 from ..verify import VERIFY_STEP_MM
 
 OUTPUT_SPACING_MM = 0.5
+MAX_FREE_DRAWS = 100_000  # draws of the box without a free point before the search gives up
+MAX_ROOT_DRAWS = 100  # root headings drawn before the last one is kept (blocked lead or not)
+ROOT_LEAD_DEVIATION_MM = 0.1  # the verification step: how far a root arc may stray from its lead
+
+
+def root_lead_length(kmax: float) -> float:
+    """ℓ₀ (mm): the length over which every arc of curvature ≤ k_max stays within 0.1 mm (the
+    verification step) of its tangent line, ℓ₀²·k_max / 2 = 0.1 mm (3.8 mm at 0.014 mm⁻¹)."""
+    return float(np.sqrt(2.0 * ROOT_LEAD_DEVIATION_MM / kmax))
 
 
 def arc_to(p: np.ndarray, t: np.ndarray, q: np.ndarray, kmax: float):
-    """Arcs from poses (p ndarray(N,3), t ndarray(N,3)) to one point q ndarray(3).
+    """Arcs from poses (p ndarray(N,3), unit t ndarray(N,3)) to one point q ndarray(3).
 
-    Returns (reachable bool ndarray(N), curvature ndarray(N), length ndarray(N)).
+    Returns (reachable bool ndarray(N), curvature ndarray(N) mm^-1, length ndarray(N) mm):
+    reachable = d·t > 0 and κ ≤ kmax (and q ≠ p), κ and L as in the module docstring.
     """
     d = q - p
     dist = np.linalg.norm(d, axis=1)
@@ -71,7 +123,14 @@ def arc_to(p: np.ndarray, t: np.ndarray, q: np.ndarray, kmax: float):
 
 
 def sample_arc(p: np.ndarray, t: np.ndarray, q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points ndarray(M,3) along the arc p(tangent t) -> q, p excluded, q included; heading at q."""
+    """Points ndarray(M,3) along the arc p(tangent t) -> q, p excluded, q included (exactly);
+    and the unit heading ndarray(3) at q.
+
+    M = ceil(L / spacing) equal angle steps, so consecutive points (chords) are at most
+    ``spacing`` apart. Point at turning angle θ: p + r sin θ t + r (1 − cos θ) n, with n the
+    unit normal towards the centre and 1 − cos θ written 2 sin²(θ/2) (no cancellation on
+    nearly straight arcs).
+    """
     d = q - p
     dist = np.linalg.norm(d)
     along = float(d @ t)
@@ -81,26 +140,53 @@ def sample_arc(p: np.ndarray, t: np.ndarray, q: np.ndarray, spacing: float) -> t
     if kappa < 1e-9:
         n = max(int(np.ceil(dist / spacing)), 1)
         s = np.arange(1, n + 1) / n
-        return p + s[:, None] * d, d / dist
+        pts = p + s[:, None] * d
+        pts[-1] = q
+        return pts, d / dist
     normal = perp_vec / perp
     r = 1.0 / kappa
     phi = np.arctan2(perp, along)
     length = 2.0 * phi * r
     n = max(int(np.ceil(length / spacing)), 1)
     theta = (np.arange(1, n + 1) / n) * 2.0 * phi
-    pts = p + r * np.sin(theta)[:, None] * t + r * (1.0 - np.cos(theta))[:, None] * normal
+    pts = p + r * np.sin(theta)[:, None] * t + (2.0 * r * np.sin(theta / 2.0) ** 2)[:, None] * normal
     pts[-1] = q
     dhat = d / dist
     heading = 2.0 * (t @ dhat) * dhat - t
     return pts, heading / np.linalg.norm(heading)
 
 
+def root_cone_half_angle(entry: np.ndarray, target: np.ndarray, kmax: float) -> float:
+    """α (rad): the largest angle between a heading at EP and EP->TP with TP in its reachable
+    set, sin α = min(1, k_max ‖TP − EP‖ / 2)."""
+    return float(np.arcsin(min(1.0, kmax * float(np.linalg.norm(np.asarray(target) - np.asarray(entry))) / 2.0)))
+
+
+def sample_root_heading(entry: np.ndarray, target: np.ndarray, kmax: float, rng) -> np.ndarray:
+    """Unit ndarray(3): a heading uniform by solid angle in the cone of half-angle
+    :func:`root_cone_half_angle` about EP->TP (cos θ uniform in [cos α, 1], azimuth uniform)."""
+    rng = np.random.default_rng(rng)
+    u, a, b, _ = chord_frame(entry, target, "z")
+    alpha = root_cone_half_angle(entry, target, kmax)
+    cos_t = 1.0 - rng.random() * (1.0 - np.cos(alpha))
+    sin_t = np.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+    az = 2.0 * np.pi * rng.random()
+    h = cos_t * u + sin_t * (np.cos(az) * a + np.sin(az) * b)
+    return h / np.linalg.norm(h)
+
+
 @dataclass(frozen=True)
 class RGRRTPlanner:
-    """Reachability-guided RRT with circular-arc edges (see the module docstring)."""
+    """Reachability-guided RRT with circular-arc edges (see the module docstring).
+
+    ``goal_bias``: probability that TP is the sample; ``max_samples``: the budget of
+    samples (free workspace samples and goal samples, reachable or not); ``root_lead_mm``:
+    the lead ℓ₀ that a root heading must have free (None: :func:`root_lead_length`; 0: none).
+    """
 
     goal_bias: float = 0.10
     max_samples: int = 1000
+    root_lead_mm: float | None = None
     name: str = "rg-rrt"
     curvature_bounded: bool = True
 
@@ -110,62 +196,82 @@ class RGRRTPlanner:
         kmax = problem.needle.kmax_per_mm
         ep = np.asarray(problem.entry, float)
         tp = np.asarray(problem.target, float)
-        lo, hi = problem.scene.workspace_box
+        if ep.shape != (3,) or tp.shape != (3,) or not (np.all(np.isfinite(ep)) and np.all(np.isfinite(tp))):
+            raise NoFeasiblePathError("rg-rrt: entry and target must be finite 3-vectors")
+        if np.linalg.norm(tp - ep) < 1e-9:
+            raise NoFeasiblePathError("rg-rrt: the entry point coincides with the target")
+        free = FreeSpace(problem)
+        if not free.points_free(tp[None])[0]:
+            raise NoFeasiblePathError("rg-rrt: the target is not free (surface clearance < 0 or outside the workspace)")
+        if not free.points_free(ep[None])[0]:
+            raise NoFeasiblePathError("rg-rrt: the entry point is not free")
+        lo, hi = (np.asarray(v, float) for v in problem.scene.workspace_box)
+
         cap = self.max_samples + 1
         pos = np.empty((cap, 3))
         head = np.empty((cap, 3))
-        cost = np.empty(cap)
+        before = np.full((cap, 3), np.nan)  # the output point before each node (none at the root)
         parent = np.full(cap, -1, dtype=np.int64)
-        axis, _ = chord_axis(ep, tp)
-        pos[0], head[0], cost[0] = ep, axis, 0.0
+        edges: list[np.ndarray | None] = [None]  # each node's arc points (parent excluded)
+        lead = root_lead_length(kmax) if self.root_lead_mm is None else float(self.root_lead_mm)
+        heading0, draws = sample_root_heading(ep, tp, kmax, rng), 1
+        while lead > 0 and draws < MAX_ROOT_DRAWS and not free.points_free(
+                densify(np.vstack([ep, ep + lead * heading0]), VERIFY_STEP_MM)).all():
+            heading0, draws = sample_root_heading(ep, tp, kmax, rng), draws + 1
+        pos[0], head[0] = ep, heading0
         n = 1
         goal_node = -1
-        samples = 0
+        samples = unreachable = collided = kinked = 0
         while samples < self.max_samples:
-            samples += 1
             is_goal = rng.random() < self.goal_bias
-            q = tp if is_goal else rng.uniform(lo, hi)
-            if not is_goal and not problem.scene.is_free(q[None], problem.needle.radius_mm)[0]:
+            q = tp if is_goal else self._free_sample(free, lo, hi, rng)
+            samples += 1
+            reach, _, length = arc_to(pos[:n], head[:n], q, kmax)
+            if not reach.any():
+                unreachable += 1
                 continue
-            # root: a straight segment into the forward half-space; other nodes: forward arcs <= kmax
-            reach, _, length = arc_to(pos[1:n], head[1:n], q, kmax)
-            d_root = q - ep
-            root_len = float(np.linalg.norm(d_root))
-            root_ok = root_len > 1e-9 and float(d_root @ axis) > 0
-            total = np.concatenate([[root_len if root_ok else np.inf], np.where(reach, cost[1:n] + length, np.inf)])
-            order = np.argsort(total, kind="stable")
-            best = -1
-            for cand in (order if is_goal else order[:8]):
-                if not np.isfinite(total[cand]):
-                    break
-                start = ep if cand == 0 else pos[cand]
-                pts, hq = sample_arc(start, d_root / root_len if cand == 0 else head[cand], q, OUTPUT_SPACING_MM)
-                if problem.scene.is_free(densify(np.vstack([start[None], pts]), VERIFY_STEP_MM),
-                                         problem.needle.radius_mm).all():
-                    best = cand
-                    break
-            if best < 0:
+            dist = np.where(reach, length, np.inf)
+            j = int(np.argmin(dist))
+            pts, hq = sample_arc(pos[j], head[j], q, OUTPUT_SPACING_MM)
+            if j > 0 and triangle_curvature(before[j], pos[j], pts[0]) > kmax:
+                kinked += 1
                 continue
-            pos[n], head[n], cost[n], parent[n] = q, hq, total[best], best
+            if not free.points_free(densify(np.vstack([pos[j][None], pts]), VERIFY_STEP_MM)).all():
+                collided += 1
+                continue
+            pos[n], head[n], parent[n] = q, hq, j
+            before[n] = pts[-2] if len(pts) > 1 else pos[j]
+            edges.append(pts)
             n += 1
             if is_goal:
                 goal_node = n - 1
                 break
         t_search = time.perf_counter() - t0
+        info = {"samples": samples, "vertices": n, "rejected_unreachable": unreachable,
+                "rejected_collision": collided, "rejected_join": kinked,
+                "root_heading": heading0.tolist(), "root_draws": draws,
+                "root_angle_deg": float(np.degrees(np.arccos(np.clip(heading0 @ (tp - ep) / np.linalg.norm(tp - ep),
+                                                                     -1.0, 1.0)))),
+                "root_cone_deg": float(np.degrees(root_cone_half_angle(ep, tp, kmax)))}
         if goal_node < 0:
-            raise NoFeasiblePathError(f"rg-rrt: no arc reached the target within {self.max_samples} samples "
-                                      f"({n - 1} vertices)")
+            raise NoFeasiblePathError(f"rg-rrt: no free arc reached the target within {self.max_samples} samples "
+                                      f"({n - 1} vertices, {unreachable} samples unreachable, "
+                                      f"{collided} arcs in collision)")
         chain = []
         v = goal_node
-        while v >= 0:
+        while v > 0:
             chain.append(v)
-            v = parent[v]
+            v = int(parent[v])
         chain.reverse()
-        points = [ep[None]]
-        for a, b in zip(chain[:-1], chain[1:]):
-            start_heading = (pos[b] - ep) / np.linalg.norm(pos[b] - ep) if a == 0 else head[a]
-            points.append(sample_arc(pos[a], start_heading, pos[b], OUTPUT_SPACING_MM)[0])
-        path = np.concatenate(points)
-        return PathResult(points=path, curve=None,
-                          timing_s={"search": t_search, "total": time.perf_counter() - t0},
-                          info={"samples": samples, "vertices": n, "arcs": len(chain) - 1})
+        path = np.concatenate([ep[None]] + [edges[v] for v in chain])
+        info["arcs"] = len(chain)
+        return PathResult(points=path, curve=None, timing_s={"search": t_search}, info=info)
+
+    @staticmethod
+    def _free_sample(free: FreeSpace, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A point uniform in the box [lo, hi] that is free (redrawn until it is)."""
+        for _ in range(MAX_FREE_DRAWS):
+            q = rng.uniform(lo, hi)
+            if free.points_free(q[None])[0]:
+                return q
+        raise NoFeasiblePathError(f"rg-rrt: no free point in {MAX_FREE_DRAWS} draws of the workspace box")
