@@ -3,8 +3,9 @@
     needlenav bench planning   --out DIR [--quick] [--backend serial|process|dask] [--scheduler ADDRESS]
                                [--workers N] [--max-entries N] [--ompl-budget S]
     needlenav bench estimation --out DIR [--quick]
+    needlenav bench replan     --out DIR [--quick]
 
-Both write DIR/results.csv, DIR/summary.json, DIR/report.md and figures; a run restarted on
+Each write DIR/results.csv, DIR/summary.json, DIR/report.md and figures; a run restarted on
 the same DIR resumes. The benchmarks live in ``needlenav.bench.planning``
 (``run_planning_bench``) and ``needlenav.bench.estimation`` (``run_estimation_bench``) and
 are imported only when asked for (CLI start-up).
@@ -54,6 +55,13 @@ def register(subparsers) -> None:
     es.add_argument("--quick", action="store_true", help="a small, fast subset")
     es.set_defaults(func=_estimation)
 
+    rp = sub.add_parser("replan", help="planning from mid-insertion poses: ours against OMPL's Vana",
+                        epilog="example:\n  needlenav bench replan --out bench_replan --quick",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    rp.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    rp.add_argument("--quick", action="store_true", help="3 queries x 2 depths x 1 pose, Vana at 0.5 s")
+    rp.set_defaults(func=_replan)
+
     p.set_defaults(func=lambda args: _missing(p))
 
 
@@ -92,6 +100,27 @@ def _planning(args) -> int:
 
 def _fmt(v) -> str:
     return "   -  " if v is None else f"{v:.4g}"
+
+
+def _replan(args) -> int:
+    from ..bench.replan import run_replan_bench
+
+    summary = run_replan_bench(args.out, quick=args.quick, progress=progress)
+    for method in ("ksv", "ompl-vana"):
+        s = summary.get(method)
+        if not s:
+            continue
+        fv, tt = s["seconds_first_verified"], s["seconds_total"]
+        rate = s["success_rate"]
+        print(f"{method:10s} success {'-' if rate is None else f'{100 * rate:.0f} %'}  first verified "
+              f"{_ms(fv['median'])}/{_ms(fv['p95'])} ms  returned {_ms(tt['median'])}/{_ms(tt['p95'])} ms "
+              "(median/p95)")
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{1000 * v:.0f}"
 
 
 def _estimation(args) -> int:

@@ -19,8 +19,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from ..geometry.nurbs import NurbsCurve
-from ..planning.plan import METRIC_KEYS
-from ..planning.plan import Candidate, Failure, Plan
+from ..planning.plan import METRIC_KEYS, Candidate, Failure, Plan
 from .atomic import write_text
 
 PLAN_VERSION = 1
@@ -38,7 +37,7 @@ def plan_to_dict(plan: Plan) -> dict:
                 "points": np.asarray(c.points, dtype=float).tolist()}
         if c.curve is not None:
             item["curve"] = c.curve.to_dict()
-        item["metrics"] = {k: float(v) for k, v in c.metrics.items()}
+        item["metrics"] = {k: None if v is None else float(v) for k, v in c.metrics.items()}  # A*: not judged
         item["timing_s"] = {k: float(v) for k, v in c.timing_s.items() if v is not None}
         candidates.append(item)
     return {
@@ -106,8 +105,13 @@ def read_plan_json(path: str | os.PathLike) -> Plan:
     seed = _get(query, "seed", f"{name}: query")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise BadInputError(f"{name}: query.seed must be an integer, got {seed!r}")
-    if "heading" in query:
-        _point(query["heading"], f"{name}: query.heading")
+    if "heading" in query:  # a plan from a pose (CONTRACTS §3): the tip is the entry, radius 0
+        heading = _point(query["heading"], f"{name}: query.heading")
+        if abs(float(np.linalg.norm(heading)) - 1.0) > 1e-6:
+            raise BadInputError(f"{name}: query.heading must be a unit vector, got {query['heading']!r}")
+        if query["entry_radius_mm"] != 0:
+            raise BadInputError(f"{name}: query.entry_radius_mm must be 0 in a plan from a pose (query.heading), "
+                                f"got {query['entry_radius_mm']!r}")
     needle = _object(_get(obj, "needle", name), f"{name}: needle")
     for key in ("kmax_per_mm", "diameter_mm"):
         _number(_get(needle, key, f"{name}: needle"), f"{name}: needle.{key}", positive=True)
@@ -134,8 +138,11 @@ def read_plan_json(path: str | os.PathLike) -> Plan:
     notes = _list(obj.get("notes", []), f"{name}: 'notes'")
     if not all(isinstance(n, str) for n in notes):
         raise BadInputError(f"{name}: 'notes' must be a list of strings")
+    timing = _timing(obj, f"{name}: timing_s")
+    if "first_verified" in timing and timing["first_verified"] < 0:
+        raise BadInputError(f"{name}: timing_s.first_verified must be >= 0 s, got {timing['first_verified']!r}")
     return Plan(query=dict(query), needle=dict(needle), scene=dict(scene), candidates=candidates,
-                failures=failures, timing_s=_timing(obj, f"{name}: timing_s"), notes=tuple(notes))
+                failures=failures, timing_s=timing, notes=tuple(notes))
 
 
 def _candidate(index: int, cand, where: str) -> Candidate:

@@ -62,10 +62,22 @@ the algorithm's per-control-point loop:
    restored (§3.3.3, "Mutation").
 The end weights (EP, TP) stay 1: a clamped curve passes through its end points whatever
 their weights, and one global scale of the weights is redundant.
+
+Heading constraint (planning from a pose, ``heading=h``). A clamped NURBS leaves P_0
+along P_1 - P_0 whatever the weights (C'(0) = p w_1 / (w_0 u_{p+1}) (P_1 - P_0)), so the
+control polygon is the raw path with its first control point moved onto the heading
+line, P_1 = P_0 + alpha h (alpha > 0), followed by the raw path's other vertices
+(:func:`heading_polygon`). alpha is optimised over the ladder alpha = f |V_1 - V_0|,
+f in ``HEADING_ALPHA_FRACTIONS``, by the F_obj of the starting individual (one
+evaluation per alpha; the one with the lowest F_obj is evolved). Points inserted on the
+first edge stay on the heading line, so every individual leaves exactly along h.
+``deadline`` (a ``time.perf_counter()`` value) stops the generations early. With neither
+option the EOP is unchanged.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,8 +181,9 @@ class Evaluator:
     def samples(self, W: np.ndarray):
         """(points (T,S,3), kappa (T,S), speed (T,S), obstacle flags (T,S)) of weights (T,n)."""
         if self.use_kernel:
-            pts, kappa, speed, sc, inside = kernels.evaluate(self.free.lookup, W, self.P_c, self.first, self.compact)
-            return pts, kappa, speed, ~((sc >= self.required) & inside)
+            pts, kappa, speed, free = kernels.evaluate(self.free.lookup, W, self.P_c, self.first, self.compact,
+                                                       self.required)
+            return pts, kappa, speed, ~free
         d = rational_derivatives(self.basis, W, self.P)
         pts, d1, d2 = d[0], d[1], d[2]
         kappa = curvature(d1, d2)
@@ -336,17 +349,48 @@ class EOPResult:
     generations: int
 
 
+#: alpha = f |V_1 - V_0| tried for P_1 = P_0 + alpha h under a heading constraint
+HEADING_ALPHA_FRACTIONS = (0.25, 0.5, 1.0)
+
+
+def heading_polygon(vertices: np.ndarray, heading: np.ndarray, fraction: float) -> np.ndarray:
+    """The raw path (V_0 first) with P_1 = V_0 + f |V_1 - V_0| h inserted (V_1 dropped when it is P_1)."""
+    v = np.asarray(vertices, dtype=float)
+    h = np.asarray(heading, dtype=float)
+    h = h / np.linalg.norm(h)
+    p1 = v[0] + fraction * float(np.linalg.norm(v[1] - v[0])) * h
+    rest = v[1:]
+    if len(rest) > 1 and np.linalg.norm(rest[0] - p1) < 1e-9:
+        rest = rest[1:]
+    return np.concatenate([v[:1], p1[None], rest])
+
+
 def optimise_raw_path_all(problem: PlanningProblem, vertices: np.ndarray, rng, params: EOPParams = EOPParams(),
-                          free: FreeSpace | None = None, initial_weights: np.ndarray | None = None) -> EOPResult:
+                          free: FreeSpace | None = None, initial_weights: np.ndarray | None = None,
+                          heading: np.ndarray | None = None, deadline: float | None = None) -> EOPResult:
     """Run the EOP on one raw path; every distinct feasible individual of the last population, best first.
 
     ``initial_weights`` (ndarray(K), only with no points inserted): the first individual,
-    the others spread about it (default: unit weights).
+    the others spread about it (default: unit weights). ``heading`` (ndarray(3)): every
+    curve leaves V_0 along it (see the module docstring); ``deadline``: a
+    ``time.perf_counter()`` value after which no further generation starts.
     """
     rng = np.random.default_rng(rng)
     free = free or FreeSpace(problem)
-    P = control_polygon(vertices, params.degree, params.control_spacing_mm)
-    ev = Evaluator(problem, P, params, free)
+    if heading is None:
+        P = control_polygon(vertices, params.degree, params.control_spacing_mm)
+        ev = Evaluator(problem, P, params, free)
+    else:
+        best_ev, best_f = None, np.inf
+        for fraction in HEADING_ALPHA_FRACTIONS:
+            P = control_polygon(heading_polygon(vertices, heading, fraction), params.degree,
+                                params.control_spacing_mm)
+            cand = Evaluator(problem, P, params, free)
+            f = float(cand.evaluate(np.ones((1, cand.n)))["F"][0])
+            if f < best_f:
+                best_ev, best_f = cand, f
+        ev = best_ev
+        initial_weights = None
     n, T = ev.n, params.population
     base = np.ones(n)
     if initial_weights is not None and len(initial_weights) == n:
@@ -357,6 +401,8 @@ def optimise_raw_path_all(problem: PlanningProblem, vertices: np.ndarray, rng, p
     pop = ev.evaluate(W)
     best_F, stale, generations = np.inf, 0, 0
     for _ in range(params.iterations):
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
         generations += 1
         prob = _rank_probabilities(pop["F"], params.selective_pressure)
         parents = pop["W"][rng.choice(T, size=T, p=prob)]

@@ -7,9 +7,11 @@ each a dozen small NumPy calls on (T, S) arrays. This kernel does the same arith
 one pass, using that only p + 1 basis functions are non-zero at each u (the compact basis
 ``B[k, s, j] = N^(k)_{first[s]+j, p}(u_s)``).
 
-The clearance lookup and inside test per sample are the validity test's compiled
-lookup (:mod:`needlenav.planning.validity`). Verification never uses this kernel — it
-uses the Scene's own field — so a rounding difference here can only cost a rejected
+The free test per sample is the validity test's compiled one
+(:mod:`needlenav.planning.validity`: :func:`lookup_point`, then :func:`certified_free`,
+which checks the exact distance wherever the interpolated field may overestimate it), so
+the EOP accepts no sample that the exact verification rejects. Verification never uses
+this kernel — it uses the Scene — so a rounding difference here can only cost a rejected
 candidate. ``tests/test_eop.py`` checks that this kernel and the NumPy path
 (``EOPParams(use_numba=False)``) agree.
 """
@@ -19,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .validity import FieldLookup, lookup_point
+from .validity import FieldLookup, certified_free, lookup_point
 
 
 def compact_basis(basis: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +36,8 @@ def compact_basis(basis: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarra
 
 
 @numba.njit(cache=True)
-def _kernel(W, P, B, first, grid, inv, has_mask, mask, radius, pts, kappa, speed, sc, inside):
+def _kernel(W, P, B, first, grid, inv, has_mask, mask, radius, required, band, occ, fwd, reach, pts, kappa, speed,
+            free):
     T, n = W.shape
     S = B.shape[1]
     m = B.shape[2]
@@ -78,21 +81,21 @@ def _kernel(W, P, B, first, grid, inv, has_mask, mask, radius, pts, kappa, speed
             pts[t, s, 1] = cy0
             pts[t, s, 2] = cz0
             ins, v = lookup_point(cx0, cy0, cz0, grid, inv, has_mask, mask)
-            inside[t, s] = ins
-            sc[t, s] = v - radius
+            free[t, s] = certified_free(cx0, cy0, cz0, ins, v - radius, required[s], band, occ, inv, fwd, reach,
+                                        radius)
 
 
-def evaluate(field: FieldLookup, W, P, first, B):
+def evaluate(field: FieldLookup, W, P, first, B, required):
     """Curves of weights W (T,n) at the samples of the compact basis (first, B) over the
-    control points P (n,3): (points (T,S,3), kappa (T,S), speed (T,S), surface clearance
-    (T,S), inside (T,S)), the field read through ``field``."""
+    control points P (n,3), with d_safe ``required`` (S,) per sample: (points (T,S,3),
+    kappa (T,S), speed (T,S), free (T,S) bool), the field read through ``field``."""
     W = np.ascontiguousarray(np.atleast_2d(W), dtype=np.float64)
     T, S = W.shape[0], B.shape[1]
     pts = np.empty((T, S, 3))
     kappa = np.empty((T, S))
     speed = np.empty((T, S))
-    sc = np.empty((T, S))
-    inside = np.empty((T, S), dtype=np.bool_)
+    free = np.empty((T, S), dtype=np.bool_)
     _kernel(W, P, B, first, field.grid, field.inv, field.has_mask, field.mask, field.radius,
-            pts, kappa, speed, sc, inside)
-    return pts, kappa, speed, sc, inside
+            np.ascontiguousarray(required, dtype=np.float64), field.band, field.occ, field.fwd, field.reach,
+            pts, kappa, speed, free)
+    return pts, kappa, speed, free

@@ -91,6 +91,11 @@ def check_query(scene, entry, target, needle: NeedleSpec, entry_radius_mm: float
         raise BadInputError(f"the target {_fmt(target)} lies outside the image volume")
     if not bool(scene.inside_workspace(target[None])[0]):
         raise BadInputError(f"the target {_fmt(target)} lies outside the brain mask")
+    label = int(scene.obstacles.sample_nearest(target))
+    if label != 0:  # checked apart: with voxels coarser than 2r/sqrt(3) a point inside can read clearance >= 0
+        name = scene.labels.get(str(label), f"label {label}")
+        raise BadInputError(f"the target {_fmt(target)} lies inside an obstacle ({name!r}, label {label}): "
+                            "no surface clearance")
     sc = float(scene.surface_clearance(target[None], needle.radius_mm)[0])  # exact (CONTRACTS §2)
     if sc < 0:
         raise BadInputError(f"the target {_fmt(target)} has surface clearance {sc:.2f} mm < 0 "

@@ -25,6 +25,12 @@ self-contained HTML page with
    obstacle classes over the T1 (``mni``) or over the brain mask, and the best path's
    trace: its projection onto the plane dotted, the part within ±2 mm of the plane solid.
 
+A plan from a pose (plan.json's ``query`` holds ``heading``; CONTRACTS §3) shows, in
+the summary, the tip, the heading and where the target lies in the pose's reachable set
+(:mod:`needlenav.planning.reachability`), and, in the 3D view, the tip, a 15 mm arrow
+along the heading and the dead zone beside it (the horn torus swept by the k_max circles
+tangent to the heading), instead of an entry area.
+
 Relative scene paths in plan.json are looked up first as given (relative to the current
 folder, as ``needlenav plan`` received them), then relative to the plan's folder.
 """
@@ -201,8 +207,10 @@ def view3d_figure(plan: Plan, scene, face_budget: int = 60000):
         x=[target[0]], y=[target[1]], z=[target[2]], mode="markers", name="target (TP)",
         marker=dict(size=7, color="#ff3b30", symbol="diamond", line=dict(color="#000", width=1)),
         hovertemplate="target (%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
+    traces += pose_traces(plan)
     traces.append(go.Scatter3d(
-        x=[entry[0]], y=[entry[1]], z=[entry[2]], mode="markers", name="query entry (EP₀)",
+        x=[entry[0]], y=[entry[1]], z=[entry[2]], mode="markers",
+        name="needle tip (start pose)" if "heading" in plan.query else "query entry (EP₀)",
         marker=dict(size=6, color="#35c759", symbol="circle-open", line=dict(width=3)),
         hovertemplate="query entry EP₀ (%{x:.1f}, %{y:.1f}, %{z:.1f})<extra></extra>"))
     # look at the paths side on: from the side of the entry point, perpendicular to the
@@ -221,6 +229,45 @@ def view3d_figure(plan: Plan, scene, face_budget: int = 60000):
     return fig, colours
 
 
+def pose_traces(plan: Plan, arrow_mm: float = 15.0) -> list:
+    """A pose plan's heading arrow and dead zone (empty for an entry-area plan)."""
+    if "heading" not in plan.query:
+        return []
+    from ..planning.reachability import PoseReach
+
+    tip, h = _query_point(plan, "entry"), np.asarray(plan.query["heading"], float)
+    reach = PoseReach.build(tip, h, float(plan.needle["kmax_per_mm"]))
+    surf = reach.dead_zone_surface(40, 40)
+    end = tip + arrow_mm * reach.heading
+    return [go.Surface(x=surf[..., 0], y=surf[..., 1], z=surf[..., 2], opacity=0.12, showscale=False,
+                       colorscale=[[0, "#ff9500"], [1, "#ff9500"]], name="dead zone (k_max circles tangent "
+                       "to the heading)", showlegend=True, hoverinfo="skip"),
+            go.Scatter3d(x=[tip[0], end[0]], y=[tip[1], end[1]], z=[tip[2], end[2]], mode="lines",
+                         line=dict(color="#ff9500", width=8), name=f"heading ({arrow_mm:g} mm)",
+                         hovertemplate="heading<extra></extra>"),
+            go.Cone(x=[end[0]], y=[end[1]], z=[end[2]], u=[h[0]], v=[h[1]], w=[h[2]], sizemode="absolute",
+                    sizeref=4.0, anchor="tip", showscale=False, colorscale=[[0, "#ff9500"], [1, "#ff9500"]],
+                    hoverinfo="skip", name="heading", showlegend=False)]
+
+
+def pose_summary(plan: Plan) -> list[tuple[str, str]]:
+    """Summary rows of a pose plan: tip, heading, where the target lies for the pose."""
+    from ..planning.reachability import PoseReach
+
+    tip, h = _query_point(plan, "entry"), np.asarray(plan.query["heading"], float)
+    target = _query_point(plan, "target")
+    reach = PoseReach.build(tip, h, float(plan.needle["kmax_per_mm"]))
+    why = reach.certificate(target)
+    angle = np.degrees(np.arccos(np.clip((target - tip) @ reach.heading / np.linalg.norm(target - tip), -1, 1)))
+    first = plan.timing_s.get("first_verified")
+    return [("start pose: tip (RAS mm)", _xyz(tip) + " (used as given, not snapped)"),
+            ("heading (unit vector)", "(" + ", ".join(f"{v:.3f}" for v in reach.heading) + ")"
+             + f", {angle:.1f}° from the tip→target direction"),
+            ("target for this pose", why or "in the reachable set (outside the dead zone of the k_max circles "
+             "tangent to the heading)"),
+            ("time to the first verified path", f"{1000 * first:.0f} ms" if first is not None else "—")]
+
+
 def best_path_profiles(plan: Plan, scene) -> dict:
     """Clearance and curvature along the best path's arc length (see item 4 of the module docstring).
 
@@ -228,7 +275,7 @@ def best_path_profiles(plan: Plan, scene) -> dict:
     """
     best = plan.best
     s, pts = polyline.resample(best.points, 0.1)
-    clearance = scene.clearance.surface_clearance(pts, float(plan.needle["diameter_mm"]) / 2.0)
+    clearance = scene.surface_clearance(pts, float(plan.needle["diameter_mm"]) / 2.0)  # exact, as d_min
     if best.curve is not None:
         curve = best.curve
         u = curve.arc_length_parameters(0.25)
@@ -365,6 +412,10 @@ def planning_report_html(plan_dir: str | Path) -> str:
                          f"{len(plan.failures)} without"),
         ("planning time", f"{total:.1f} s" if total is not None else "—"),
     ]
+    if "heading" in query:  # a plan from a pose: the tip replaces the entry area
+        summary = [row for row in summary if row[0] not in ("entry point EP₀ (RAS mm)", "entry area radius",
+                                                            "entry points")]
+        summary[:0] = pose_summary(plan)
     if plan.best is not None:
         b = plan.best.metrics
         summary.append(("best path", f"#1: length {b['length_mm']:.1f} mm, d_min {b['d_min_mm']:.2f} mm, "

@@ -24,7 +24,10 @@ non-obstacle 6-neighbour or on the grid's edge.
 1. q lies in the cell of an obstacle voxel v: then c_v is the nearest voxel centre of all
    (for any integer w and every axis |u_i - w_i| >= |u_i - v_i| because
    |u_i - v_i| <= 1/2), so the exact clearance is |q - c_v|. This case is handled
-   explicitly (``rint(u)`` inside the grid and occupied).
+   explicitly (``rint(u)`` inside the grid and occupied). (With voxels coarser than
+   2r/sqrt 3 this literal contract value lets a needle of radius r stand at the corner
+   of an obstacle's voxels; the planners' target check refuses a target inside an
+   obstacle voxel outright.)
 2. Otherwise let c_v be the nearest obstacle centre. q is not in v's cell, so some axis
    has |u_i - v_i| > 1/2; the neighbour w = v + sign(u_i - v_i) e_i has
    |u_i - w_i| = | |u_i - v_i| - 1 | < |u_i - v_i| and the other axes unchanged, so it is

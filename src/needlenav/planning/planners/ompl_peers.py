@@ -31,6 +31,13 @@ link that closed the gap broke the curvature bound). Vana distance and interpola
 asymmetric, so the planner is OMPL's RRT (RRT* needs symmetric steering) with the range
 unbounded (like RG-RRT's arcs) and 10 % goal bias. RRT stops at its first solution.
 
+Start pose (planning from a pose, ``start_heading=h``): one start state, the entry (the
+needle's tip) with heading h, instead of the 17. The local frame is then rotated about
+the chord so that h lies in its x-y plane (a = the unit part of h across the chord; the
+"least" helper axis when h is along the chord): the start pitch is 0 and the yaw is
+the angle between h and the chord, so the 80 degree pitch bound never excludes the
+start. OMPL's Vana path leaves the start state exactly along its heading.
+
 Budgets and timing. Each planner gets ``budget_s`` seconds of wall time (the bench gives
 the same budget as our planner's). For the ℝ³ planners the solve runs in slices of
 ``slice_s`` so the time to the first raw solution is recorded (the bindings do not take a
@@ -216,6 +223,7 @@ class OMPLVanaPlanner:
     goal_cone_deg: float = 30.0
     curvature_safety: float = 0.7  # horizontal and vertical radii are each >= rho: 3D curvature <= sqrt(2)/rho
     goal_tolerance_mm: float = 1e-3  # only a connection to a goal sample (exactly TP) counts
+    start_heading: tuple | None = None  # plan from a pose: the one start heading (world, any length)
     name: str = "ompl-vana"
     curvature_bounded: bool = True
 
@@ -225,7 +233,8 @@ class OMPLVanaPlanner:
         _seed_ompl(ou, rng)
         t0 = time.perf_counter()
         ep, tp = np.asarray(problem.entry, float), np.asarray(problem.target, float)
-        T = chord_transform(ep, tp, helper="least")  # local -> world: origin EP, +x along EP→TP
+        T = (chord_transform(ep, tp, helper="least") if self.start_heading is None  # local -> world: origin EP,
+             else _heading_transform(ep, tp, np.asarray(self.start_heading, float)))  # +x along EP→TP
         D = float(np.linalg.norm(tp - ep))
         rho = 1.0 / (self.curvature_safety * problem.needle.kmax_per_mm)
         space = ob.VanaStateSpace(rho, math.radians(self.max_pitch_deg))
@@ -245,7 +254,14 @@ class OMPLVanaPlanner:
         ss.setStateValidityChecker(lambda s: space.satisfiesBounds(s) and test.point_free(s[0], s[1], s[2]))
         si.setMotionValidator(ob.VanaMotionValidator(si))
         si.setStateValidityCheckingResolution(CHECK_SPACING_MM / space.getMaximumExtent())
-        for tilt in (0.0, 15.0, 30.0):
+        if self.start_heading is not None:
+            h_local = T[:3, :3].T @ (np.asarray(self.start_heading, float) / np.linalg.norm(self.start_heading))
+            s = space.allocState()
+            s[0] = s[1] = s[2] = 0.0
+            s.setYaw(math.atan2(h_local[1], h_local[0]))
+            s.setPitch(math.asin(float(np.clip(h_local[2], -1.0, 1.0))))
+            ss.addStartState(s)
+        for tilt in ((0.0, 15.0, 30.0) if self.start_heading is None else ()):
             for turn in (range(1) if tilt == 0 else range(8)):
                 a = 2 * math.pi * turn / 8
                 s = space.allocState()
@@ -291,3 +307,15 @@ class OMPLVanaPlanner:
                           timing_s={"first_solution": t_solve, "to_first_feasible": t_solve,
                                     "ompl": t_solve, "total": time.perf_counter() - t0},
                           info={"turning_radius_mm": rho, "goal_gap_mm": gap, "budget_s": self.budget_s})
+
+
+def _heading_transform(entry: np.ndarray, target: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """ndarray(4,4) local -> world: origin at entry, x along entry -> target, y = heading's part across it."""
+    T = chord_transform(entry, target, helper="least")
+    u = T[:3, 0]
+    across = heading - (heading @ u) * u
+    if np.linalg.norm(across) > 1e-9 * np.linalg.norm(heading):
+        a = across / np.linalg.norm(across)
+        T[:3, 1] = a
+        T[:3, 2] = np.cross(u, a)
+    return T
