@@ -15,8 +15,9 @@ from needlenav.bench.planning.tables import (
 )
 from needlenav.errors import NoFeasiblePathError
 from needlenav.planning.evaluate import evaluate
+from needlenav.planning.pose_planner import heading_error_deg
 from needlenav.planning.registry import get_planner
-from needlenav.planning.verify import path_curvature
+from needlenav.planning.verify import path_curvature, verify_path
 
 
 @pytest.fixture(scope="module")
@@ -122,3 +123,17 @@ def test_straight_chord_detection():
     bent = line.copy()
     bent[25] += [0, 0, 0.01]
     assert not is_straight_chord(bent)
+
+
+def test_pose_fallback_plans_from_the_entry_with_a_heading_in_the_reachable_cone(blocked_scene):
+    prob = problem(blocked_scene, (5, 40, 40), (75, 40, 40))
+    planner = get_planner("ksv")
+    result, why = planner._pose_fallback(prob, np.random.default_rng(3))
+    assert result is not None, why
+    assert result.info["attempt"].startswith("pose fallback")
+    h = np.asarray(result.info["heading"])
+    alpha = np.degrees(np.arcsin(0.014 * 70 / 2))
+    assert np.degrees(np.arccos(h @ [1.0, 0, 0])) <= alpha + 1e-9
+    assert heading_error_deg(result.points, h) <= 0.5
+    assert verify_path(prob, result.points, result.curve).ok
+    assert get_planner("ksv-thesis").offers_pose_fallback is False

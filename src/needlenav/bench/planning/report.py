@@ -102,7 +102,9 @@ def _attempt_table(attempts: dict, queries) -> list[str]:
     L = ["## Which attempt of `ksv` solved each entry point\n",
          "KSV = Fig. 3.2's volume with margin (what `ksv-thesis` does first), KSV no margin (its retry), then ours: "
          "straight chord (chosen on F_cost over the KSV's path, or when the KSV found none), free-heading arcs, "
-         "cubic C/S-curves, the ellipsoid; none = no verified path.\n",
+         "cubic C/S-curves, the ellipsoid, then planning from the entry pose with headings in the reachable cone "
+         "(pose fallback); none = no verified path. Without the pose fallback its points would be failures, so "
+         "FR before/after it is read off this table.\n",
          "| entry area | " + " | ".join(seen) + " |", "|" + "---|" * (1 + len(seen))]
     names = [q["name"] for q in queries if q["name"] in attempts]
     for q in names:

@@ -138,7 +138,8 @@ def _paired_differences(records, reference: str, others: list[str]) -> dict:
 
 # the attempt of the KSV planner (planners/ksv.py) that solved an entry point, by the start of its label
 ATTEMPT_GROUPS = (("straight chord", "straight chord"), ("ksv, no margin", "KSV no margin"), ("ksv", "KSV"),
-                  ("free-heading arcs", "arcs"), ("cubic", "cubics"), ("ellipsoid", "ellipsoid"))
+                  ("free-heading arcs", "arcs"), ("cubic", "cubics"), ("ellipsoid", "ellipsoid"),
+                  ("pose fallback", "pose fallback"))
 
 
 def attempt_group(label: str) -> str:

@@ -38,6 +38,17 @@ the chord already is a feasible path. ``info["attempt"]`` is then ``"straight ch
 with and without margin, no chord, no fallback (and no path when |TP - EP| >= sqrt(8) r,
 where Fig. 3.2 cannot be drawn; the thesis notes that this needs |TP - EP| > 202 mm).
 
+The pose fallback (ours): when every attempt fails, the entry point is planned *from a
+pose* (:class:`..pose_planner.PosePlanner`: single arc, two-arc C/S curves, a pose-rooted
+tree + EOP) with ``pose_headings`` headings drawn uniformly by solid angle in the cone
+about EP -> TP of half-angle alpha, sin alpha = min(1, k_max |TP - EP| / 2) — the thesis's
+tilted insertion (theta of Fig. 3.2) restricted to the headings from which the target is
+not in the pose's dead zone (:mod:`..reachability`: beyond alpha the single arc to TP
+needs k > k_max, so TP lies inside the horn torus) — tried closest to the axis first; the
+first heading that yields a verified path wins (``info["attempt"]`` "pose fallback (heading
+N deg from EP->TP)"), which is how entry points on sulcal rims, where every curve through
+the KSV grazes the rim, are recovered.
+
 Timing: ``raw_paths``/``optimisation`` sum over every attempt; ``raw_paths_first_attempt``
 is the raw-path search of the first attempt alone (what Table 3.3 times).
 """
@@ -56,6 +67,7 @@ from ...geometry.frames import chord_frame
 from ...geometry.nurbs import NurbsCurve
 from ..eop import EOPParams, optimise_raw_path_all
 from ..metrics import CostWeights, path_metrics
+from ..pose_planner import PoseParams, PosePlanner
 from ..problem import PathResult, PlanningProblem
 from ..rrt_star import GridSampler, RRTStarParams, grow_raw_paths
 from ..search_volume import EllipsoidRegion, KinematicSearchVolume
@@ -77,6 +89,7 @@ class KSVParams:
     fallback_semi_minor_mm: float = 25.0
     optimise_last: int | None = None  # EOP on the N shortest raw paths only (None: all, as the thesis)
     give_up_after: int = 5  # consecutive raw paths without a feasible NURBS before an attempt is abandoned
+    pose_headings: int = 8  # headings of the pose fallback (0: no pose fallback)
 
 
 class RawPathFamily(Enum):
@@ -246,7 +259,35 @@ class KSVPlanner:
             reasons.append(f"{attempt.label}: {why}")
         if chord is not None:
             return self._finish(chord, reasons, timing, t0, c0)
+        if self.offers_pose_fallback and self.params.pose_headings > 0:
+            result, why = self._pose_fallback(problem, rng)
+            if result is not None:
+                return self._finish(result, reasons, timing, t0, c0)
+            reasons.append(f"pose fallback: {why}")
         raise NoFeasiblePathError("; ".join(reasons))
+
+    offers_pose_fallback = True
+
+    def _pose_fallback(self, problem: PlanningProblem, rng) -> tuple[PathResult | None, str]:
+        """Plan from the entry point with headings in the reachable cone (module docstring)."""
+        p = self.params
+        entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
+        u, a, b, L = chord_frame(entry, target, helper="z")
+        alpha = np.arcsin(min(1.0, problem.needle.kmax_per_mm * L / 2.0))
+        # uniform by solid angle in the cone: cos(theta) uniform in [cos(alpha), 1]
+        cos_t = 1.0 - rng.random(p.pose_headings) * (1.0 - np.cos(alpha))
+        theta = np.sort(np.arccos(np.clip(cos_t, -1.0, 1.0)))
+        phi = rng.uniform(0.0, 2.0 * np.pi, p.pose_headings)
+        planner = PosePlanner(PoseParams(cost=p.cost))
+        for t, f in zip(theta, phi):
+            h = np.cos(t) * u + np.sin(t) * (np.cos(f) * a + np.sin(f) * b)
+            best = planner.solve(problem, h, rng.spawn(1)[0]).best
+            if best is not None:
+                info = {"attempt": f"pose fallback (heading {np.degrees(t):.1f} deg from EP->TP)",
+                        "cost": best.metrics["cost"], "pose_stage": best.stage, "heading": h.tolist()}
+                return PathResult(points=best.points, curve=best.curve, timing_s={}, info=info), ""
+        return None, (f"no verified path from {p.pose_headings} headings within {np.degrees(alpha):.1f} deg "
+                      "of EP->TP")
 
     @staticmethod
     def _finish(result: PathResult, reasons, timing, t0, c0) -> PathResult:
@@ -330,6 +371,7 @@ class KSVThesisPlanner(KSVPlanner):
 
     name = "ksv-thesis"
     offers_chord = False
+    offers_pose_fallback = False
 
     def attempts(self, problem: PlanningProblem) -> list[_Attempt]:
         p = self.params
