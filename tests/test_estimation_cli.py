@@ -157,13 +157,16 @@ def test_estimation_bench_quick_writes_contract_files_and_resumes(tmp_path, monk
     import csv
     import json
 
-    from needlenav.bench.estimation import filters, pbn4, run_estimation_bench
+    from needlenav.bench.estimation import filters, leader, mismatch, pbn4, run_estimation_bench
     from needlenav.errors import BadInputError
 
     # the two-segment study only (the four-segment section has its own tests)
     monkeypatch.setattr(pbn4, "run_pbn4_section", lambda out, quick, progress: "")
-    # and without the filter comparison (tests/test_faults.py covers it)
+    # and without the filter comparison (tests/test_faults.py covers it), the leader table
+    # and the mismatch section (tests/test_estimation_mismatch.py)
     monkeypatch.setattr(filters, "bench_section", lambda out, quick, progress: ("", [], {}))
+    monkeypatch.setattr(mismatch, "bench_section", lambda out, quick, progress: ("", [], {}))
+    monkeypatch.setattr(leader, "run_section", lambda out, quick: ("", {}))
 
     out = tmp_path / "bench"
     run_estimation_bench(out, quick=True)
@@ -174,9 +177,12 @@ def test_estimation_bench_quick_writes_contract_files_and_resumes(tmp_path, monk
     assert list(rows[0])[:11] == ["method", "case", "sigma_mm", "repetition", "e_t_median_mm", "e_t_p95_mm",
                                   "roll_median_deg", "roll_p95_deg", "orientation_median_deg",
                                   "convergence_mm", "steps_per_s"]
-    assert {r["method"] for r in rows} == {"ekf", "geometric"} and len(rows) == 8
+    # --quick keeps the thesis's filter beside ours at every sigma
+    assert {r["method"] for r in rows} == {"ekf", "ekf-thesis", "geometric"} and len(rows) == 12
+    assert {r["sigma_mm"] for r in rows if r["method"] == "ekf-thesis"} == {"0.07", "0.28"}
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"ekf", "geometric"}
+    assert set(summary) == {"ekf", "ekf-thesis", "geometric"}
+    assert "ekf-thesis" in (out / "report.md").read_text()
     assert summary["ekf"]["median"]["e_t_median_mm"] < summary["geometric"]["median"]["e_t_median_mm"]
     assert "Fig. 4.5 table" in (out / "report.md").read_text()
     n_jobs = len((out / "jobs.jsonl").read_text().splitlines())

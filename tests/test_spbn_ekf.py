@@ -106,7 +106,7 @@ def test_position_std_reflects_the_covariance():
     assert std[-1].max() < 0.5
 
 
-def test_thesis_plain_filter_without_coupling_still_tracks_position():
+def test_our_filter_with_the_coupling_off_still_tracks_position():
     sim = simulate_spbn("p2", 0.07, 13)
     params = dataclasses.replace(sim.params, coupling_deg=0.0)
     _, depth, et, _ = _errors(sim, params)

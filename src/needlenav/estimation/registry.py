@@ -10,6 +10,12 @@ its filters, ``name -> (params, seed) -> PoseFilter``:
   in the log are not used;
 * ``ekf-gated`` — the sequential, per-sensor gated EKF (:class:`~.filters.sequential.GatedEKF`)
   on the same model, with re-acquisition; uses the 5-DoF axes when the log has them;
+* ``ekf-thesis`` — the thesis's filter as the thesis sets it, no tuning: for "spbn" Table
+  4.1's Qp = 1e-9 (every state) and Qm = 1 mm^2, no follow-the-leader coupling
+  (:func:`~.needles.spbn.ekf.make_thesis_ekf`); for "pbn4" the 15-state filter with §4.3.2's
+  Qp = 1e-2 and Qm = 1 mm^2, none of our roll fixes (:func:`~.needles.pbn4.ekf.make_thesis_ekf`;
+  the thesis has no table for the four-segment filter, these are its in-gel settings).
+  It overrides the file's Qp / Qm_mm2 / coupling_deg / gate;
 * ``ukf``, ``pf`` — the sequential unscented and particle filters (``seed``: ``--seed``);
   they use the 5-DoF axes when the log has them.
 
@@ -92,6 +98,7 @@ MODELS: Mapping[str, ModelEntry] = MappingProxyType({
             "ekf-gated": Sequential("GatedEKF", "needles.spbn.adapter:SpbnAdapter"),
             "ukf": Sequential("PoseUKF", "needles.spbn.adapter:SpbnAdapter"),
             "pf": Sequential("PosePF", "needles.spbn.adapter:SpbnAdapter"),
+            "ekf-thesis": Lazy("needles.spbn.ekf:make_thesis_ekf"),
         }),
     "pbn4": ModelEntry(
         name="pbn4", n_segments=N_SEGMENTS["pbn4"],
@@ -107,6 +114,7 @@ MODELS: Mapping[str, ModelEntry] = MappingProxyType({
             "ekf-gated": Sequential("GatedEKF", "needles.pbn4.adapter:Pbn4Adapter"),
             "ukf": Sequential("PoseUKF", "needles.pbn4.adapter:Pbn4Adapter"),
             "pf": Sequential("PosePF", "needles.pbn4.adapter:Pbn4Adapter"),
+            "ekf-thesis": Lazy("needles.pbn4.ekf:make_thesis_ekf"),
         }),
 })
 

@@ -1,7 +1,7 @@
 """`needlenav bench estimation`: the thesis's sPBN simulation study, Fig. 4.5 (§4.3.1, §4.4.1).
 
-Jobs: method (``ekf``, ``geometric``) × case (insertions p1..p4) × sigma (0.07, 0.14, 0.21,
-0.28 mm) × repetition (3) — 96 runs; ``--quick``: p1, p3 × sigma 0.07, 0.28 × 1 repetition.
+Jobs: method (``ekf``, ``ekf-thesis``, ``geometric``) × case (insertions p1..p4) × sigma (0.07, 0.14, 0.21,
+0.28 mm) × repetition (3) — 144 runs; ``--quick``: p1, p3 × sigma 0.07, 0.28 × 1 repetition.
 Each (case, sigma, repetition) is one simulated insertion (seed
 ``SeedSequence([case#, sigma#, rep])``) that both methods see, as in the thesis.
 
@@ -15,8 +15,11 @@ the convergence phase); the geometric method only where it defines a pose
 (``defined_fraction``). Extra EKF columns: ``convergence_wrong_roll_mm`` — the same
 insertion filtered from a wrong initial roll of 30 deg; ``e_t_median_nominal_k1_mm`` and
 ``k1_final_rel_error`` — filtered from the nominal k1 = 1.85e-4 (2x / 5x too small for
-p2 / p3), k1 learnt online; ``roll_p95_nocoupling_deg`` — the thesis's plain filter
-(follow-the-leader coupling off).
+p2 / p3), k1 learnt online; ``roll_p95_nocoupling_deg`` — *our* filter with the
+follow-the-leader coupling off (our Qp and noise-matched Qm kept: not the thesis's filter).
+``ekf-thesis`` rows are the thesis's filter as Table 4.1 sets it (``estimate --filter
+ekf-thesis``: Qp = 1e-9 on every state, Qm = 1 mm^2, no coupling) on the same insertions;
+their ``convergence_wrong_roll_mm`` is from the same 30 deg start.
 
 The Fig. 4.5 table pools every sample of every run per sigma (per-run samples are kept in
 ``DIR/samples/*.npz``); ``fig_4_5.png`` shows them as box plots. ``summary.json``:
@@ -49,7 +52,8 @@ from .timing import timed
 
 CASES = ("p1", "p2", "p3", "p4")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
-METHODS = ("ekf", "geometric")
+METHODS = ("ekf", "ekf-thesis", "geometric")
+FILTERS = ("ekf", "ekf-thesis")  # the methods that are registry filters (the rest: geometric)
 SKIP_MM = 10.0
 COLUMNS = ["method", "case", "sigma_mm", "repetition", "e_t_median_mm", "e_t_p95_mm", "roll_median_deg",
            "roll_p95_deg", "orientation_median_deg", "convergence_mm", "steps_per_s",
@@ -63,6 +67,11 @@ THESIS = {
     "geo": "geometric: E_t < 1 mm and E_r < 5 deg at sigma_1 = 0.07 mm, worsening faster with sigma than the EKF",
     "gel_conv": "in gel the EKF's roll converged within 7.5-10 mm of insertion (Fig. 4.6)",
 }
+#: Table 4.2 (sPBN in gel, EKF vs the geometric pose): (trial, E_t 25/50/75th mm,
+#: E_r,phi (roll) 25/50/75th deg) — with Qp = 1e-3, Qm = 1 mm^2 (§4.3.1, in-gel tuning)
+THESIS_GEL = ((1, (0.16, 0.29, 0.46), (0.63, 1.40, 2.57)),
+              (2, (0.11, 0.23, 0.39), (1.98, 2.77, 4.74)),
+              (3, (0.32, 0.40, 0.47), (2.71, 3.71, 4.90)))
 
 
 def study_config(quick: bool) -> dict:
@@ -70,7 +79,7 @@ def study_config(quick: bool) -> dict:
     cases = ("p1", "p3") if quick else CASES
     sigmas = (0.07, 0.28) if quick else SIGMAS
     reps = 1 if quick else 3
-    return {"version": 1, "quick": bool(quick), "cases": list(cases), "sigmas": list(sigmas),
+    return {"version": 2, "quick": bool(quick), "cases": list(cases), "sigmas": list(sigmas),
             "repetitions": reps, "methods": list(METHODS), "skip_mm": SKIP_MM}
 
 
@@ -123,6 +132,17 @@ def _run_case(case: str, sigma: float, rep: int, samples_dir: Path) -> list[dict
                      conv_w=conv_w, et_k=np.median(et_k[mask]), k1_err=k1_err,
                      roll_p=np.percentile(roll_p[mask], 95)))
     _save(samples_dir, "ekf", case, sigma, rep, et, roll, ang, mask)
+
+    # the thesis's filter (Table 4.1's Qp, Qm; no coupling) on the same insertion
+    filt = make_filter(sim.params, "ekf-thesis")
+    filt.run(sim.log)
+    est, sec, sps = timed(filt.run, sim.log)
+    et, roll, ang, geo, mask = errors(est)
+    conv = max(metrics.convergence_length(depth, roll[:, i]) for i in range(2))
+    _, roll_w, _, _, _ = errors(make_filter(wrong, "ekf-thesis").run(sim.log))
+    conv_w = max(metrics.convergence_length(depth, roll_w[:, i]) for i in range(2))
+    rows.append(_row("ekf-thesis", case, sigma, rep, et, roll, ang, geo, mask, conv, sps, sec, conv_w=conv_w))
+    _save(samples_dir, "ekf-thesis", case, sigma, rep, et, roll, ang, mask)
 
     g, sec, sps = timed(model.run_geometric, sim.log, sim.params)
     et, roll, ang, geo, mask = errors(g.track, g.defined)
@@ -227,15 +247,16 @@ def summarise(rows, cfg) -> dict:
             sub = [r for r in mine if r["sigma_mm"] == sg]
             e = _stats(sub)
             e["failure_rate"] = float(np.mean([_failed(r) for r in sub]))
-            if m == "ekf":
+            if m in FILTERS:
                 cw = np.array([r["convergence_wrong_roll_mm"] for r in sub], dtype=float)
                 c0 = np.array([r["convergence_mm"] for r in sub], dtype=float)
                 e["convergence_right_start_mm"] = {"median": finite_or_none(np.median(c0)), "max": finite_or_none(np.max(c0))}
-                e["k1_final_rel_error_median"] = finite_or_none(np.median([r["k1_final_rel_error"] for r in sub]))
-                e["e_t_median_nominal_k1_mm"] = finite_or_none(np.median([r["e_t_median_nominal_k1_mm"] for r in sub]))
                 e["convergence_wrong_roll_mm"] = {"median": finite_or_none(np.median(cw)),
                                                    "max": finite_or_none(np.max(cw)),
                                                    "share_within_10mm": float(np.mean(cw <= 10.0))}
+            if m == "ekf":
+                e["k1_final_rel_error_median"] = finite_or_none(np.median([r["k1_final_rel_error"] for r in sub]))
+                e["e_t_median_nominal_k1_mm"] = finite_or_none(np.median([r["e_t_median_nominal_k1_mm"] for r in sub]))
             s["by_sigma"][f"{sg:.2f}"] = e
         summary[m] = s
     return summary
@@ -250,7 +271,7 @@ def write_figure(out: Path, samples_dir: Path, cfg) -> None:
 
     names = [("e_t", "E_t [mm]"), ("roll", "E_r roll φ [deg]"), ("pitch", "E_r pitch θ [deg]"),
              ("yaw", "E_r yaw ψ [deg]")]
-    fig, axes = plt.subplots(len(names), 2, figsize=(9, 11), sharex=True)
+    fig, axes = plt.subplots(len(names), len(METHODS), figsize=(4.5 * len(METHODS), 11), sharex=True)
     for j, m in enumerate(METHODS):
         for i, (key, label) in enumerate(names):
             data = []
@@ -267,11 +288,11 @@ def write_figure(out: Path, samples_dir: Path, cfg) -> None:
             ax.set_xticks(range(1, len(cfg["sigmas"]) + 1), [f"{s:.2f}" for s in cfg["sigmas"]])
             if key == "e_t":
                 ax.axhline(1.0, color="r", lw=0.8, ls="--")
-            elif not (m == "ekf" and key in ("pitch", "yaw")):
+            elif not (m in FILTERS and key in ("pitch", "yaw")):
                 ax.axhline(5.0, color="r", lw=0.8, ls="--")
             ax.set_ylabel(label)
             if i == 0:
-                ax.set_title("EKF" if m == "ekf" else "geometric approach")
+                ax.set_title({"ekf": "EKF (ours)", "ekf-thesis": "EKF as Table 4.1 sets it"}.get(m, "geometric approach"))
             if i == len(names) - 1:
                 ax.set_xlabel("σ [mm]")
     fig.suptitle("Fig. 4.5 reproduction: errors after the first 10 mm, both segments, all insertions")
@@ -311,6 +332,31 @@ def render_report(rows, pooled, summary, cfg) -> str:
              f" / p95 {_f(pooled[low]['geometric']['roll_p95'], 2)} deg; at σ = {top} mm roll p95 "
              f"{_f(pooled[top]['geometric']['roll_p95'], 2)} deg.")
     L.append(f"- Thesis: {THESIS['gel_conv']}. Ours (simulation, from a wrong initial roll of 30°): see below.")
+    L += ["", "## Our filter beside the thesis's filter (`ekf` vs `ekf-thesis`) and the thesis's figures", "",
+          "`ekf-thesis` is the thesis's EKF as Table 4.1 sets it: Qp = 1e-9 on every state, Qm = 1 mm², no "
+          "follow-the-leader coupling, no tuning (`needlenav estimate --filter ekf-thesis`). `ekf` is ours: "
+          "per-state Qp, Qm = σ² (the calibrated noise), coupling 1.5°. Pooled samples after the first "
+          f"{cfg['skip_mm']:.0f} mm; convergence = median per-run depth after which |roll error| ≤ 5° to the end, "
+          "filter started 30° off.", "",
+          "| σ [mm] | method | E_t median [mm] | E_t p95 [mm] | roll median [deg] | roll p95 [deg] | "
+          "conv. from 30° off, median (max) [mm] | thesis, simulation (Fig. 4.5) |",
+          "|---|---|---|---|---|---|---|---|"]
+    for s in pooled:
+        for m in FILTERS:
+            e = pooled[s][m]
+            c = summary[m]["by_sigma"][s]["convergence_wrong_roll_mm"]
+            note = "" if m != "ekf-thesis" else (
+                "E_t < 1 mm" + ("; roll reaches the 5° yardstick (σ_4)" if s == top else ""))
+            L.append(f"| {s} | {m} | {_f(e['e_t_median'])} | {_f(e['e_t_p95'])} | {_f(e['roll_median'], 2)} | "
+                     f"{_f(e['roll_p95'], 2)} | {_f(c['median'], 1)} ({_f(c['max'], 1)}) | {note} |")
+    L += ["", "Thesis in gel (Table 4.2, sPBN, EKF against the geometric pose; Qp = 1e-3, Qm = 1 mm², its "
+          "in-gel tuning; convergence 8, 7.5, 10 mm): E_t 25/50/75th [mm] and roll E_r,φ 25/50/75th [deg]:", "",
+          "| trial | E_t 25th | E_t 50th | E_t 75th | roll 25th | roll 50th | roll 75th |",
+          "|---|---|---|---|---|---|---|"]
+    for trial, et, ro in THESIS_GEL:
+        L.append(f"| {trial} | " + " | ".join(f"{v:.2f}" for v in (*et, *ro)) + " |")
+    L += ["", "In gel the reference orientation is the geometric method's, not a truth, and the noise is "
+          "the gel's; the simulation rows above are against the simulator's truth."]
     L += ["", "## EKF convergence (depth after which |roll error| <= 5 deg to the end) and online k1", "",
           "| σ [mm] | from a wrong roll of 30°: median [mm] | max [mm] | share ≤ 10 mm | from the true roll: "
           "median [mm] | max [mm] | from nominal k1 = 1.85e-4: final k1 rel. error (median) | E_t median [mm] |",
@@ -328,8 +374,11 @@ def render_report(rows, pooled, summary, cfg) -> str:
                  f"{_f(s['median']['convergence_mm'], 1)} | {_f(s['median']['steps_per_s'], 0)} | "
                  f"{100 * s['failure_rate_pooled']:.0f} % |")
     noc = [r["roll_p95_nocoupling_deg"] for r in rows if r["method"] == "ekf" and r["sigma_mm"] == max(cfg["sigmas"])]
-    L += ["", f"The thesis's plain filter (follow-the-leader coupling off) at σ = {top} mm: median per-run roll "
-          f"p95 {_f(float(np.median(noc)), 2)} deg (column roll_p95_nocoupling_deg).",
+    thz = [r["roll_p95_deg"] for r in rows if r["method"] == "ekf-thesis" and r["sigma_mm"] == max(cfg["sigmas"])]
+    L += ["", f"Our filter with the follow-the-leader coupling off (our Qp and Qm kept — *not* the thesis's "
+          f"filter) at σ = {top} mm: median per-run roll p95 {_f(float(np.median(noc)), 2)} deg (column "
+          f"roll_p95_nocoupling_deg); the thesis's filter (`ekf-thesis`, Table 4.1): "
+          f"{_f(float(np.median(thz)), 2)} deg.",
           "", "A run fails when E_t p95 ≥ 1 mm or roll p95 ≥ 5 deg (the thesis's acceptance criteria). "
           "The geometric method is scored only where it defines a pose (defined_fraction).",
           "", "![Fig. 4.5](fig_4_5.png)", ""]

@@ -11,8 +11,9 @@ Jobs: case (the pbn4 profiles) × sigma (0.07, 0.14, 0.21, 0.28 mm) × repetitio
 * ``ekf`` — ``estimate --filter ekf`` with the parameters the simulator writes (the fix:
   physics-derived Qp, torsion-rate state, common-mode roll prior, first-sample roll
   initialisation);
-* ``ekf-thesis`` — the thesis's filter as written, *without the fix*: 15 states, one
-  scalar Qp = 1e-2 and Qm = 1 mm^2 (its in-gel values, §4.3.2), rolls independent;
+* ``ekf-thesis`` — ``estimate --filter ekf-thesis``, the thesis's filter as written,
+  *without the fix*: 15 states, one scalar Qp = 1e-2 and Qm = 1 mm^2 (its in-gel values,
+  §4.3.2 — the only settings the thesis gives for this filter), rolls independent;
 * ``geometric`` — the centre-line method (§4.3.2), scored where it defines a pose.
 
 Columns (CONTRACTS §5, then ours): E_t median / p95 (mm, all four tips, after the first
@@ -34,7 +35,7 @@ import numpy as np
 
 from ...estimation import metrics
 from ...estimation.needles.pbn4 import model as pm
-from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf
+from ...estimation.needles.pbn4.ekf import Pbn4EKF, make_ekf, make_thesis_ekf
 from ...estimation.registry import get_model
 from ...io.atomic import finite_or_none, write_csv, write_json
 from ..runlog import RunLog, claim_settings
@@ -90,14 +91,12 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
         return [finite_or_none(np.sqrt(np.nanmean(d[..., a] ** 2))) for a in range(3)]
 
     rows = []
-    thesis = dataclasses.replace(sim.params, Qp=np.array(1e-2), Qm_mm2=np.array(1.0))
     # (filter, parameters, the filter for the run started 30 deg off). For the fixed filter
     # the first-sample roll initialisation is off in that run — it would simply replace the
     # 30 deg — so the wrong start really reaches the filter.
     variants = {"ekf": (lambda p: make_ekf(p), sim.params,
                         lambda p: Pbn4EKF(p, roll_init=False, common_prior=True, torsion_rate=True)),
-                "ekf-thesis": (lambda p: Pbn4EKF(p, roll_init=False, common_prior=False, torsion_rate=False),
-                               thesis, None)}
+                "ekf-thesis": (make_thesis_ekf, sim.params, None)}  # `estimate --filter ekf-thesis`
     for name, (make, params, make_wrong) in variants.items():
         filt = make(params)
         filt.run_states(log)                       # warm-up (compile / cache load)

@@ -116,7 +116,7 @@ class _PoseFilterBase:
         """The adapter's linear pseudo-measurement (the follow-the-leader coupling), if any, as
         an exact Kalman update (the Gaussian filters; for a linear h the unscented update
         equals it). The PF applies it as a likelihood factor instead."""
-        c = self.adapter.coupling(k)
+        c = self.adapter.coupling(k, self.x)
         if c is None:
             return
         G, r = c
@@ -335,7 +335,10 @@ class PosePF(_PoseFilterBase):
         self._Z = None
 
     def _couple(self, k):
-        c = self.adapter.coupling(k)
+        # the pseudo-measurement's row (which segment leads) from the cloud's weighted mean:
+        # one row for all particles, as the Gaussian filters use their mean
+        w = normalise_log_weights(self.logw)
+        c = self.adapter.coupling(k, weighted_mean(self.X, w, self.adapter.angle_states))
         if c is None:
             return
         G, r = c

@@ -132,7 +132,7 @@ class Pbn4Adapter:
     def tip_jacobian(self, x):
         return h_and_jacobian(x, self.k, self.eps, self.zero_off, False)[1]
 
-    def coupling(self, k):
+    def coupling(self, k, x=None):
         return None  # the follow-the-leader torsion is in the process model (the rate state)
 
     def to_track(self, t, xs, stds, extras) -> PoseTrack:

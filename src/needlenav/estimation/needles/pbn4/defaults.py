@@ -47,3 +47,12 @@ SCALED_STATES = tuple(range(IDV))             # x, y, z, theta, psi, phi_1..4 (+
 #: (0.55 / sqrt(1000 samples) = 0.018 deg/mm per sample)
 RATE_P0 = math.radians(0.55) ** 2
 RATE_QP = math.radians(0.018) ** 2
+
+#: the thesis's four-segment filter (§4.3.2, in-gel, the only settings the thesis gives for
+#: it — there is no four-segment simulation study and no table): "Q_p = 1 10^-2 and
+#: Q_m = 1 mm^2", one Qp for all 15 states of (4.33) in the filter's units; applied per
+#: sample of the log (at 10 Hz and 1 mm/s our per-0.1-mm scaling of the pose and torsion
+#: states is exactly per sample; the thesis sampled at 2 Hz in gel and does not say how Qp
+#: would change with the rate).
+THESIS_QP = 1e-2
+THESIS_QM_MM2 = 1.0

@@ -55,7 +55,8 @@ Fix, in four parts, each derived from that analysis (none fitted to a test inser
   keeps the start independent of a badly chosen P0 or initial roll.
 
 ``Pbn4EKF(params, roll_init=False, common_prior=False)`` with a scalar ``Qp`` is the
-thesis's filter as written, the baseline of the benchmark.
+thesis's filter as written; :func:`make_thesis_ekf` (``--filter ekf-thesis``) sets it up with
+the thesis's own values (§4.3.2: Qp = 1e-2, Qm = 1 mm^2), the baseline of the benchmark.
 
 Speed: the whole loop is one numba-compiled function on the compiled steps of
 :mod:`needlenav.estimation.filters.kalman`; :func:`run_reference` runs the same model through the
@@ -68,6 +69,7 @@ the sensor positions (5-DoF axes in the log are not used) with the confidence co
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -90,6 +92,8 @@ from .defaults import (
     RATE_P0,
     RATE_QP,
     SCALED_STATES,
+    THESIS_QM_MM2,
+    THESIS_QP,
 )
 
 
@@ -317,6 +321,22 @@ def make_ekf(params: EstimationParams) -> Pbn4EKF:
     prior (the full fix). ``Pbn4EKF(params)`` alone is the 15-state filter (with the
     initialisation and common-mode prior), which the UKF/PF adapters build on."""
     return Pbn4EKF(params, roll_init=True, common_prior=True, torsion_rate=True)
+
+
+def thesis_params(params: EstimationParams) -> EstimationParams:
+    """``params`` with the thesis's four-segment settings (§4.3.2: Qp = 1e-2 for every state,
+    Qm = 1 mm^2; :data:`.defaults.THESIS_QP`) and no gate; the file's Qp, Qm_mm2 and gate are
+    replaced, ``P0`` and ``initial_roll_deg`` kept (the thesis gives no initial covariance:
+    without one, :data:`.defaults.DEFAULT_P0`, our choice)."""
+    return dataclasses.replace(params, Qp=np.array(THESIS_QP), Qm_mm2=np.array(THESIS_QM_MM2), gate=0.0)
+
+
+def make_thesis_ekf(params: EstimationParams, seed: int = 0) -> Pbn4EKF:
+    """``needlenav estimate --filter ekf-thesis`` for "pbn4": the thesis's 15-state filter as
+    written (4.33)-(4.39) with its in-gel settings (:func:`thesis_params`) — no torsion-rate
+    state, no common-mode roll prior, no first-sample roll fit, no gate, no monitoring.
+    ``seed`` unused."""
+    return Pbn4EKF(thesis_params(params), roll_init=False, common_prior=False, torsion_rate=False)
 
 
 def make_monitored_ekf(params: EstimationParams, seed: int = 0) -> MonitoredFilter:

@@ -29,6 +29,7 @@ when the leading role passes between segments). An optional common initial twist
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -39,6 +40,8 @@ from ....errors import BadInputError
 from ....geometry.frames import apply_inverse_transform, rotate_frames_inverse
 from ....geometry.rotations import rotation_to_quaternion
 from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
+from ...mismatch import NONE as NO_MISMATCH
+from ...mismatch import Mismatch, child_rng
 from ..torsion import TorsionParams, saturated_increment
 from .defaults import DEFAULT_QP
 from .model import (
@@ -126,11 +129,14 @@ def lengths_from_offsets(depth: np.ndarray, delta_v: np.ndarray, delta_h: np.nda
                      s + np.maximum(-dv, 0.0), s + np.maximum(-dh, 0.0)], axis=1)
 
 
-def integrate_rear_pose(lengths: np.ndarray, k: float, eps: float, substeps: int = 4) -> np.ndarray:
+def integrate_rear_pose(lengths: np.ndarray, k: float, eps: float, substeps: int = 4,
+                        k_factor=None) -> np.ndarray:
     """Integrate (4.24) for the rear frame; returns (x, y, z, theta, psi) ndarray(T, 5).
 
     lengths ndarray(T, 4) mm; the first row starts at the origin heading +x. Between rows
     the offsets are linear in the rear's arc length; RK4 with ``substeps`` steps per row.
+    ``k_factor``: None, or a function of the rear's depth s (mm) -> factor, the steering
+    coefficient being k k_factor(s) at each RK4 stage (mismatch: curvature with depth).
     """
     L = np.asarray(lengths, dtype=float)
     T = L.shape[0]
@@ -140,10 +146,11 @@ def integrate_rear_pose(lengths: np.ndarray, k: float, eps: float, substeps: int
     out = np.zeros((T, 5))
     y = np.zeros(5)
 
-    def rate(y, a, b):
+    def rate(y, a, b, s):
         th, ps = y[3], y[4]
+        kk = k if k_factor is None else k * k_factor(s)
         return np.array([math.cos(th) * math.cos(ps), math.cos(th) * math.sin(ps), -math.sin(th),
-                         k * (a - eps * th), k * (b - eps * ps)])
+                         kk * (a - eps * th), kk * (b - eps * ps)])
 
     for t in range(1, T):
         ds = lr[t] - lr[t - 1]
@@ -154,10 +161,11 @@ def integrate_rear_pose(lengths: np.ndarray, k: float, eps: float, substeps: int
             a0, b0 = dv[t - 1] + f0 * (dv[t] - dv[t - 1]), dh[t - 1] + f0 * (dh[t] - dh[t - 1])
             a1, b1 = dv[t - 1] + f1 * (dv[t] - dv[t - 1]), dh[t - 1] + f1 * (dh[t] - dh[t - 1])
             a2, b2 = dv[t - 1] + f2 * (dv[t] - dv[t - 1]), dh[t - 1] + f2 * (dh[t] - dh[t - 1])
-            k1 = rate(y, a0, b0)
-            k2 = rate(y + 0.5 * h * k1, a1, b1)
-            k3 = rate(y + 0.5 * h * k2, a1, b1)
-            k4 = rate(y + h * k3, a2, b2)
+            s0, s1, s2 = (lr[t - 1] + f * ds for f in (f0, f1, f2))
+            k1 = rate(y, a0, b0, s0)
+            k2 = rate(y + 0.5 * h * k1, a1, b1, s1)
+            k3 = rate(y + 0.5 * h * k2, a1, b1, s1)
+            k4 = rate(y + h * k3, a2, b2, s2)
             y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         out[t] = y
     return out
@@ -236,12 +244,20 @@ class Pbn4Truth:
 
 def truth_from_lengths(t: np.ndarray, lengths: np.ndarray, needle: Pbn4Needle,
                        torsion: TorsionParams = TorsionParams(), initial_twist: float = 0.0,
-                       substeps: int = 4) -> Pbn4Truth:
-    """Everything the simulator knows, for given encoder lengths ndarray(T, 4)."""
+                       substeps: int = 4, k_factor=None, extra_roll=None) -> Pbn4Truth:
+    """Everything the simulator knows, for given (true) segment lengths ndarray(T, 4).
+
+    ``k_factor``: None or depth (mm) -> factor of the steering coefficient (curvature
+    varying with depth, :mod:`needlenav.estimation.mismatch`; the leaders' transforms use
+    k k_factor(l_r) of each row); ``extra_roll`` ndarray(T, 4) rad added to the
+    follow-the-leader torsion (the mismatch's slip)."""
     L = np.asarray(lengths, dtype=float)
     eps, k = needle.eps, needle.k
-    pose = integrate_rear_pose(L, k, eps, substeps)
+    pose = integrate_rear_pose(L, k, eps, substeps, k_factor)
     phi = torsion_for(L, pose, eps, torsion, initial_twist)
+    if extra_roll is not None:
+        phi = phi + extra_roll
+    k_rows = np.full(L.shape[0], k) if k_factor is None else k * k_factor(L.min(axis=1))
     T = L.shape[0]
     states = np.empty((T, 15))
     tip_pos = np.empty((T, N_SEG, 3))
@@ -253,7 +269,7 @@ def truth_from_lengths(t: np.ndarray, lengths: np.ndarray, needle: Pbn4Needle,
         x = state_from_pose(pose[r], L[r], phi[r], eps)
         states[r] = x
         for i in range(N_SEG):
-            q, R = segment_point(x, i, k, eps, zero)
+            q, R = segment_point(x, i, k_rows[r], eps, zero)
             tip_pos[r, i], tip_rot[r, i] = q, R
             sensors[r, i] = q + R @ offs[i]
     return Pbn4Truth(t=np.asarray(t, dtype=float), lengths=L, states=states, tip_pos=tip_pos,
@@ -271,13 +287,27 @@ class Pbn4Simulation:
     sigma_mm: float
     seed: int
     initial_twist_deg: float
+    #: the encoders' lengths ndarray(T, 4) when they differ from ``truth.lengths`` (actuation
+    #: lag), else None; ``needle`` is the filter's (nominal) needle, ``k_true`` the truth's k
+    encoder_lengths: np.ndarray | None = None
+    mismatch: Mismatch = NO_MISMATCH
+    k_true: float | None = None
 
 
 def simulate_pbn4(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
                   length_mm: float = 110.0, rate_hz: float = 10.0, speed_mm_s: float = 1.0,
                   radius_mm: float = 1.25, sensor_offsets_mm=None, k: float | None = None,
-                  torsion: TorsionParams = TorsionParams(), initial_twist_deg: float = 0.0) -> Pbn4Simulation:
-    """Simulate one insertion of the named profile (``PROFILES``) with noise ``sigma_mm``."""
+                  torsion: TorsionParams = TorsionParams(), initial_twist_deg: float = 0.0,
+                  mismatch: Mismatch = NO_MISMATCH) -> Pbn4Simulation:
+    """Simulate one insertion of the named profile (``PROFILES``) with noise ``sigma_mm``.
+
+    ``mismatch`` (:class:`needlenav.estimation.mismatch.Mismatch`, default none: today's
+    insertion bit for bit): the truth's k is ``steering`` times the profile's (``needle``
+    keeps the profile's, the filter's), varies with depth, its torsion amplitude is
+    ×``torsion``, segments behind the front slip (a random walk on a child stream of
+    ``seed``), and the segments follow the encoders through a first-order lag."""
+    if not isinstance(mismatch, Mismatch):
+        raise BadInputError(f"mismatch must be a Mismatch, got {type(mismatch).__name__}")
     if profile not in PROFILES:
         raise BadInputError(f"unknown pbn4 profile {profile!r} (known: {', '.join(PROFILES)})")
     if not (sigma_mm >= 0 and math.isfinite(sigma_mm)):
@@ -291,11 +321,23 @@ def simulate_pbn4(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0
     L = lengths_from_offsets(depth, dv, dh)
     offs = DEFAULT_SENSOR_OFFSETS if sensor_offsets_mm is None else np.asarray(sensor_offsets_mm, float)
     needle = Pbn4Needle(radius_mm=radius_mm, k=prof.k if k is None else float(k), sensor_offsets_mm=offs)
-    truth = truth_from_lengths(t, L, needle, torsion, math.radians(initial_twist_deg))
+    if mismatch.is_none:
+        truth = truth_from_lengths(t, L, needle, torsion, math.radians(initial_twist_deg))
+        enc, k_true = None, needle.k
+    else:
+        L_true = mismatch.lagged(t, L)
+        k_true = mismatch.true_k(needle.k)
+        true_needle = dataclasses.replace(needle, k=k_true)
+        truth = truth_from_lengths(t, L_true, true_needle, mismatch.torsion_params(torsion),
+                                   math.radians(initial_twist_deg),
+                                   k_factor=mismatch.curvature_factor if mismatch.varies_with_depth else None,
+                                   extra_roll=mismatch.slip(L_true, child_rng(seed)))
+        enc = None if L_true is L else L
     readings = truth.sensors + rng.normal(0.0, sigma_mm, size=truth.sensors.shape)
     return Pbn4Simulation(truth=truth, readings=readings, needle=needle, profile=profile,
                           sigma_mm=float(sigma_mm), seed=int(seed) if seed is not None else 0,
-                          initial_twist_deg=float(initial_twist_deg))
+                          initial_twist_deg=float(initial_twist_deg), encoder_lengths=enc,
+                          mismatch=mismatch, k_true=k_true)
 
 
 def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
@@ -322,7 +364,8 @@ def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
         valid = rng.random((T, N_SEG)) >= drop_fraction
         valid[0, ~valid.any(axis=0)] = True
         sensors[~valid] = np.nan
-    log = InsertionLog(t=tr.t, lengths=tr.lengths, sensors=sensors, valid=valid,
+    enc = tr.lengths if sim.encoder_lengths is None else sim.encoder_lengths
+    log = InsertionLog(t=tr.t, lengths=enc, sensors=sensors, valid=valid,
                        source=f"simulated pbn4 {profile}")
     truth = PoseTrack(t=tr.t, position=apply_inverse_transform(M, tr.tip_pos),
                       quaternion=rotation_to_quaternion(rotate_frames_inverse(M, tr.tip_rot)),
@@ -335,6 +378,8 @@ def simulate(profile: str = DEFAULT_PROFILE, sigma_mm: float = 0.07, seed=0, *,
         simulation={"profile": profile, "description": prof.description, "sigma_mm": sim.sigma_mm,
                     "seed": sim.seed, "k_true": sim.needle.k, "rate_hz": 10.0, "length_mm": 110.0,
                     "v1_mm_s": 1.0, "initial_twist_deg": float(initial_twist_deg),
-                    "drop_fraction": float(drop_fraction)},
+                    "drop_fraction": float(drop_fraction),
+                    **({} if sim.mismatch.is_none else {"k_true": sim.k_true, "k_filter": sim.needle.k,
+                                                        "mismatch": sim.mismatch.to_dict()})},
         source="simulated")
     return Simulation(log=log, truth=truth, params=params)

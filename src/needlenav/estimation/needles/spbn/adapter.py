@@ -7,7 +7,8 @@ in how they propagate uncertainty. The model's kernels are imported, not copied:
 ``transition / transition_jacobian / measurement_and_jacobian`` (4.14-4.20), the 5-DoF
 axes of :mod:`..five_dof`, and the follow-the-leader coupling of :mod:`.ekf` (the rear's
 roll equals the leader's roll of ``tau`` mm of cruise ago, phi_r - phi_l + tau dphi_l = 0
-with std ``coupling_deg``: a linear pseudo-measurement, :meth:`SpbnAdapter.coupling`).
+with std ``coupling_deg``: a linear pseudo-measurement, :meth:`SpbnAdapter.coupling`; the
+leader from the sign of delta_t of the filter's current estimate, eq. 4.5).
 Batch kernels evaluate many states in one compiled call.
 """
 
@@ -84,8 +85,9 @@ class SpbnAdapter:
     constant_q = True
     default_particles = DEFAULT_PARTICLES
 
-    def __init__(self, params: EstimationParams, direction_std_deg: float = fd.DEFAULT_DIRECTION_STD_DEG):
-        self.cfg = SpbnEKF(params)
+    def __init__(self, params: EstimationParams, direction_std_deg: float = fd.DEFAULT_DIRECTION_STD_DEG,
+                 leader: str = "state"):
+        self.cfg = SpbnEKF(params, leader=leader)
         self.params = params
         self.n = sm.N_STATES
         self.angle_states = np.zeros(self.n, dtype=np.bool_)
@@ -136,13 +138,21 @@ class SpbnAdapter:
     def tips(self, X):
         return tips_batch(X, self.eps)
 
-    def coupling(self, k):
-        """(G ndarray(n), variance) of the follow-the-leader pseudo-measurement G x = 0, or None."""
+    def coupling(self, k, x=None):
+        """(G ndarray(n), variance) of the follow-the-leader pseudo-measurement G x = 0, or None.
+
+        The leader is the EKF's rule (:class:`.ekf.SpbnEKF` ``leader``): by default the sign
+        of delta_t = delta - eps psi of the current estimate ``x`` (eq. 4.5,
+        :func:`.model.leads_a`); ``leader="encoder"`` (or no ``x``) the encoders' l1 >= l2."""
         r_c = self.cfg.r_c
         if not r_c > 0:
             return None
         G = np.zeros(self.n)
-        coupling_row(G, self.lead_a[k], self.tau[k])
+        if self.cfg.leader == "state" and x is not None:
+            lead = bool(sm.leads_a(np.ascontiguousarray(x, dtype=float), self.eps))
+        else:
+            lead = bool(self.lead_a[k])
+        coupling_row(G, lead, self.tau[k])
         return G, r_c
 
     def to_track(self, t, xs, stds, extras) -> PoseTrack:

@@ -28,3 +28,11 @@ DEFAULT_P0 = np.array([1e-6, 1e-6, 1e-8, 1e-8, (4e-4) ** 2,
 #: torsion-rate bound of the thesis's torsion model (4.41): at most
 #: a (1 - 1/(1 + e^{bc})) = 0.055 deg per 0.1 mm of cruise, i.e. ~0.0096 rad/mm
 MAX_TORSION_RATE = 0.0096
+
+#: the thesis's filter, Table 4.1 (column group "EKF"): one process-noise variance Qp for every
+#: state, and the measurement-noise variance Qm. The table prints "Q_p 10^-9" and "Q_m [mm] 1":
+#: Qm is a variance, so we read its unit as mm^2 (a 1 mm std per axis); Qp, printed without a
+#: unit, is applied as printed to each of the 11 states in the filter's own units, per step
+#: (the protocol's 10 Hz at 1 mm/s, where per step, per 0.1 mm and per 0.1 s coincide).
+THESIS_QP = 1e-9
+THESIS_QM_MM2 = 1.0

@@ -23,25 +23,40 @@ discretisation of (4.1); k1 a tiny one so it can still drift to its true value. 
 among powers of ten on simulated insertions with seeds other than the tests', the way
 the thesis chose Qp = 10^-j.)
 
-Follow-the-leader coupling (our addition, ``[filter] coupling_deg``, default 1.5 deg,
-0 = the thesis's filter): the thesis's torsion hypothesis (§4.3.1) says the rear segment
-has the torsion the leader had at the same depth, i.e. tau mm of cruise earlier, tau known
-from the encoders alone (:func:`follow_lag`: when the needle's front reached the rear's
-current depth; capped at 60 mm). After each sensor update the filter applies the scalar
-pseudo-measurement ``0 = phi_r - phi_l + tau dphi_l`` (first-order phi_l(l - tau)) with
-std ``coupling_deg`` (its row: :func:`coupling_row`, shared with the sequential filters of
-:mod:`.adapter`).
+Follow-the-leader coupling (our addition, ``[filter] coupling_deg``, default 1.5 deg, 0 =
+off, which is not the thesis's filter, see ``ekf-thesis`` below): the thesis's torsion
+hypothesis (§4.3.1) says the rear segment has the torsion the leader had at the same
+depth, i.e. tau mm of cruise earlier, tau known from the encoders alone
+(:func:`follow_lag`: when the needle's front reached the rear's current depth; capped at
+60 mm). After each sensor update the filter applies the scalar pseudo-measurement ``0 =
+phi_r - phi_l + tau dphi_l`` (first-order phi_l(l - tau)) with std ``coupling_deg`` (its
+row: :func:`coupling_row`, shared with the sequential filters of :mod:`.adapter`). Which
+segment leads (``leader="state"``, the default): the sign of the tip offset of the
+filter's own state, delta_t = delta - eps psi (eqs. 4.2, 4.5; :func:`.model.leads_a`),
+evaluated on the posterior after the row's sensor update — the same rule the measurement
+function uses to place the two tips, so the coupling and h never disagree about who is in
+front. ``leader="encoder"`` is the rule before this fix: A leads when l1 >= l2, i.e. the
+sign of the *base* offset delta alone. The two differ whenever |delta| < eps |psi|: near
+every leader switch of a bent needle (eps = 1.06 mm for R_n = 1.25 mm, so at psi = 20 deg
+for |delta| < 0.37 mm) — there the old rule tied the wrong segment to the other's past.
+The lag tau stays an encoder quantity (how long ago the front reached the rear's depth).
+
 Why: roll is observable from a sensor only through its distance from the insertion axis
 (T' = R_x(phi) T rotates about that axis); early in the insertion that distance is just
 the 0.6 mm lateral sensor offset, and later a rear sensor can pass close to the axis
 (y_rear ~ -offset_y) where its phi is unobservable and drifts. Coupling lets both sensors
 inform both torsions: on the simulated protocol at sigma = 0.28 mm the roll error p95
-drops from ~8 deg (no coupling) to ~3 deg.
+drops from ~4 deg (median per run, no coupling) to ~2.3 deg (bench of 2026-12-16).
 
 Speed: the whole filter loop is one numba-compiled function (``_run``) built on the
 generic compiled steps of :mod:`needlenav.estimation.filters.kalman`; the readable Python
 :class:`~needlenav.estimation.filters.kalman.ExtendedKalmanFilter` runs the same model in
 :func:`run_reference` (tests check both agree).
+
+``needlenav estimate --filter ekf-thesis`` is :func:`make_thesis_ekf`: this filter with Table
+4.1's Qp = 1e-9 (every state) and Qm = 1 mm^2, coupling off — the thesis's plain filter.
+(Turning ``coupling_deg`` off alone is *not* the thesis's filter: it keeps our per-state Qp
+and the noise-matched Qm.)
 
 ``needlenav estimate --filter ekf`` is :func:`make_monitored_ekf`: this filter on the sensor
 positions (5-DoF axes in the log are not used) with the confidence columns of
@@ -50,6 +65,7 @@ positions (5-DoF axes in the log are not used) with the confidence columns of
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -68,6 +84,8 @@ from .defaults import (
     DEFAULT_QP,
     MAX_FOLLOW_LAG_MM,
     MAX_TORSION_RATE,
+    THESIS_QM_MM2,
+    THESIS_QP,
 )
 
 
@@ -115,9 +133,16 @@ def follow_lag(clock: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.maximum(t - tstar, 0.0)
 
 
+#: how the coupling picks the leader: "state" (sign of delta_t of the state, eq. 4.5) or
+#: "encoder" (l1 >= l2, the rule before the fix; kept to measure the difference)
+LEADER_RULES = ("state", "encoder")
+
+
 def coupling_lags(lengths: np.ndarray):
     """(lead_a ndarray(T) bool, tau ndarray(T) mm) of the follow-the-leader coupling: whether
-    segment A leads, and the lag :func:`follow_lag` in mm of cruise (capped)."""
+    segment A leads by the *encoders* (l1 >= l2, used only by ``leader="encoder"``; the
+    default rule takes the leader from the state, :func:`.model.leads_a`), and the lag
+    :func:`follow_lag` in mm of cruise (capped)."""
     L = lengths
     lead_a = np.ascontiguousarray(L[:, 0] >= L[:, 1])
     tau = np.minimum(follow_lag(L.min(axis=1), L), MAX_FOLLOW_LAG_MM)
@@ -140,7 +165,8 @@ def coupling_row(G, lead_a, tau):
 
 
 @njit(cache=True)
-def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_c, xs, stds, d2s):
+def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_c, lead_from_state,
+         xs, stds, d2s):
     T = z.shape[0]
     x = x0.copy()
     P = P0.copy()
@@ -162,7 +188,8 @@ def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_
         if r_c > 0.0:
             # Follow-the-leader (thesis 4.3.1): the rear has the torsion the leader had
             # tau mm of cruise ago, phi_r = phi_l(l - tau) ~ phi_l - tau dphi_l (first order).
-            ir, il = coupling_row(G[0], lead_a[k], tau[k])
+            la = sm.leads_a(x, eps) if lead_from_state else lead_a[k]
+            ir, il = coupling_row(G[0], la, tau[k])
             hc[0] = x[ir] - x[il] + tau[k] * x[il + 1]
             update_step(x, P, zc, hc, G, Rc, vc, ac, 0.0)
         for j in range(x.shape[0]):
@@ -182,11 +209,18 @@ def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_
 
 
 class SpbnEKF:
-    """The sPBN EKF configured from :class:`EstimationParams`; ``run(log) -> PoseTrack``."""
+    """The sPBN EKF configured from :class:`EstimationParams`; ``run(log) -> PoseTrack``.
 
-    def __init__(self, params: EstimationParams):
+    ``leader``: how the follow-the-leader coupling picks the leading segment,
+    ``"state"`` (sign of delta_t, eq. 4.5; default) or ``"encoder"`` (l1 >= l2, the old rule).
+    """
+
+    def __init__(self, params: EstimationParams, leader: str = "state"):
         if params.model != "spbn":
             raise BadInputError(f"{params.source}: model {params.model!r} is not 'spbn'")
+        if leader not in LEADER_RULES:
+            raise ValueError(f"leader must be one of {LEADER_RULES}, got {leader!r}")
+        self.leader = leader
         self.params = params
         self.eps = sm.epsilon(params.radius_mm)
         self.offsets = np.ascontiguousarray(params.sensor_offsets_mm, dtype=float)
@@ -245,7 +279,7 @@ class SpbnEKF:
         d2s = np.empty(T)
         lead_a, tau = coupling_lags(log.lengths)
         _run(x0, self.initial_covariance(log), self.Q, self.R, ds, dd, dt, z, valid, self.eps, self.offsets,
-             self.gate, lead_a, tau, self.r_c, xs, stds, d2s)
+             self.gate, lead_a, tau, self.r_c, self.leader == "state", xs, stds, d2s)
         return xs, stds, d2s
 
     def run(self, log: InsertionLog) -> PoseTrack:
@@ -258,6 +292,24 @@ def make_monitored_ekf(params: EstimationParams, seed: int = 0) -> MonitoredFilt
     """``needlenav estimate --filter ekf`` for "spbn": :class:`SpbnEKF` on the sensor positions
     with frozen-sample removal and the confidence columns (``seed`` unused: deterministic)."""
     return MonitoredFilter(SpbnEKF(params), gate=params.gate)
+
+
+def thesis_params(params: EstimationParams) -> EstimationParams:
+    """``params`` with the thesis's filter settings of Table 4.1 (:data:`.defaults.THESIS_QP`,
+    :data:`.defaults.THESIS_QM_MM2`) and no coupling, no gate. What the file's ``[filter]``
+    says about Qp, Qm_mm2, coupling_deg and gate is replaced: the thesis's filter is not
+    tuned. ``P0`` and ``initial_roll_deg`` are kept (the thesis gives no initial covariance,
+    so without a ``P0`` the filter starts from :func:`default_p0`, our choice; the initial
+    roll is the run's starting condition, not a setting of the filter)."""
+    return dataclasses.replace(params, Qp=np.array(THESIS_QP), Qm_mm2=np.array(THESIS_QM_MM2),
+                               coupling_deg=0.0, gate=0.0)
+
+
+def make_thesis_ekf(params: EstimationParams, seed: int = 0) -> SpbnEKF:
+    """``needlenav estimate --filter ekf-thesis`` for "spbn": the thesis's EKF (4.13)-(4.20) as
+    Table 4.1 sets it — Qp = 1e-9 for every state, Qm = 1 mm^2, no follow-the-leader
+    coupling, no gate, no monitoring (:func:`thesis_params`). ``seed`` unused."""
+    return SpbnEKF(thesis_params(params))
 
 
 def run_reference(params: EstimationParams, log: InsertionLog) -> np.ndarray:

@@ -74,6 +74,16 @@ def epsilon(radius_mm: float) -> float:
 
 
 @njit(cache=True)
+def leads_a(x, eps):
+    """True when segment A leads in state x ndarray(11): the sign of the tip offset
+    delta_t = delta - eps psi (4.2), (4.5) — A when delta_t >= 0 (the tie is immaterial: at
+    delta_t = 0 the two tip frames coincide), B when delta_t < 0. This is the model's own
+    rule (``planar_poses``, ``measurement_and_jacobian``), so every user of "the leader"
+    agrees with the measurement function."""
+    return x[IDELTA] - eps * x[IPSI] >= 0.0
+
+
+@njit(cache=True)
 def _sc(xi):
     """S = sin(xi)/xi, C = (1-cos xi)/xi and their derivatives dS/dxi, dC/dxi."""
     if abs(xi) < 1e-4:

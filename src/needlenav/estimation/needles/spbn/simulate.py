@@ -33,6 +33,8 @@ import numpy as np
 from ....errors import BadInputError
 from ....geometry.frames import apply_inverse_transform
 from ...data import EstimationParams, InsertionLog, PoseTrack, Simulation
+from ...mismatch import NONE as NO_MISMATCH
+from ...mismatch import Mismatch, child_rng
 from ..torsion import TorsionParams, simulate_torsion
 from . import model as sm
 from .defaults import DEFAULT_QP
@@ -65,10 +67,13 @@ def offset_profile(name: str, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def integrate_planar(t, lr, delta, k1, eps, substeps=10):
+def integrate_planar(t, lr, delta, k1, eps, substeps=10, k_factor=None):
     """(x, y, psi) ndarray(T, 3) of the rear tip by midpoint integration of (4.1).
 
     delta and the rear length lr are linearly interpolated inside each sample interval.
+    ``k_factor``: None (k1 constant) or a function of the rear's depth s (mm) -> factor, so
+    that the steering coefficient is k1 k_factor(s), evaluated at each sub-step's midpoint
+    (the mismatch's curvature varying with depth, :mod:`needlenav.estimation.mismatch`).
     """
     T = t.shape[0]
     out = np.zeros((T, 3))
@@ -78,10 +83,11 @@ def integrate_planar(t, lr, delta, k1, eps, substeps=10):
         for j in range(substeps):
             f_mid = (j + 0.5) / substeps
             d_mid = delta[k - 1] + f_mid * (delta[k] - delta[k - 1])
-            psi_mid = psi + 0.5 * k1 * (d_mid - eps * psi) * dl
+            kk = k1 if k_factor is None else k1 * k_factor(lr[k - 1] + f_mid * (lr[k] - lr[k - 1]))
+            psi_mid = psi + 0.5 * kk * (d_mid - eps * psi) * dl
             x += math.cos(psi_mid) * dl
             y += math.sin(psi_mid) * dl
-            psi += k1 * (d_mid - eps * psi_mid) * dl
+            psi += kk * (d_mid - eps * psi_mid) * dl
         out[k] = (x, y, psi)
     return out
 
@@ -90,18 +96,30 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
                   sensor_offsets_mm=DEFAULT_OFFSETS_MM, radius_mm: float = DEFAULT_RADIUS_MM,
                   torsion: TorsionParams = TorsionParams(), rate_hz: float = 10.0,
                   length_mm: float = 110.0, v1_mm_s: float = 1.0, substeps: int = 10,
-                  insertion_frame=None, drop_fraction: float = 0.0, k1: float | None = None):
+                  insertion_frame=None, drop_fraction: float = 0.0, k1: float | None = None,
+                  mismatch: Mismatch = NO_MISMATCH):
     """One simulated insertion; returns a :class:`needlenav.estimation.data.Simulation`.
 
     ``insertion_frame`` ndarray(4, 4) M (tracker -> insertion; default identity): the log
     and the truth are written in the tracker frame p_tr = M^-1 p_ins. ``drop_fraction``
     removes that share of sensor samples at random (missing cells). ``k1`` overrides the
     profile's steering coefficient.
+
+    ``mismatch`` (:class:`needlenav.estimation.mismatch.Mismatch`; default none — today's
+    insertion bit for bit): the truth disobeys the model — its k1 is ``steering`` times the
+    profile's (``params.k`` stays the profile's: the filter's value) and varies with depth,
+    k1(s) = k1_true (1 + a sin(2 pi s / P + p0)), in the integration and in the truth's k1
+    state row by row; the torsion amplitude a is ×``torsion``; a segment behind the other
+    slips by a random walk (its own stream, so the noise is unchanged); the segments move
+    with the encoder lengths through a first-order lag (the log keeps the encoders'). The
+    mismatch is written to ``params.simulation["mismatch"]`` (absent when none).
     """
     if profile not in PROFILES:
         raise BadInputError(f"unknown spbn profile {profile!r} (known: {', '.join(PROFILES)})")
     if not (sigma_mm >= 0 and math.isfinite(sigma_mm)):
         raise BadInputError(f"sigma_mm must be a finite number >= 0, got {sigma_mm!r}")
+    if not isinstance(mismatch, Mismatch):
+        raise BadInputError(f"mismatch must be a Mismatch, got {type(mismatch).__name__}")
     rng = np.random.default_rng(seed)
     k1 = PROFILE_K1[profile] if k1 is None else float(k1)
     offsets = np.asarray(sensor_offsets_mm, dtype=float)
@@ -111,14 +129,25 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
     lr = v1_mm_s * t
     delta = offset_profile(profile, t)
     lengths = np.stack([lr + np.maximum(delta, 0.0), lr + np.maximum(-delta, 0.0)], axis=1)
-    planar = integrate_planar(t, lr, delta, k1, eps, substeps)
-    dtip = delta - eps * planar[:, 2]
-    phi = simulate_torsion(lengths, np.stack([dtip, dtip], axis=1),
-                           np.stack([dtip > 0, dtip < 0], axis=1), torsion)
+    # the truth: the segments' real lengths (actuation lag), steering and torsion law
+    true_len = mismatch.lagged(t, lengths)
+    if true_len is not lengths:
+        lr_true, delta_true = true_len.min(axis=1), true_len[:, 0] - true_len[:, 1]
+    else:
+        lr_true, delta_true = lr, delta
+    k1_true = mismatch.true_k(k1)
+    k_factor = mismatch.curvature_factor if mismatch.varies_with_depth else None
+    planar = integrate_planar(t, lr_true, delta_true, k1_true, eps, substeps, k_factor)
+    dtip = delta_true - eps * planar[:, 2]
+    phi = simulate_torsion(true_len, np.stack([dtip, dtip], axis=1),
+                           np.stack([dtip > 0, dtip < 0], axis=1), mismatch.torsion_params(torsion))
+    slip = mismatch.slip(true_len, child_rng(seed))
+    if slip is not None:
+        phi = phi + slip
     xs = np.zeros((n, sm.N_STATES))
     xs[:, sm.IX], xs[:, sm.IY], xs[:, sm.IPSI] = planar.T
-    xs[:, sm.IDELTA] = delta
-    xs[:, sm.IK1] = k1
+    xs[:, sm.IDELTA] = delta_true
+    xs[:, sm.IK1] = k1_true if k_factor is None else k1_true * k_factor(lr_true)
     xs[:, sm.IPHI_A] = phi[:, 0]
     xs[:, sm.IPHI_B] = phi[:, 1]
     meas = np.array([sm.measurement(xs[k], eps, offsets) for k in range(n)]).reshape(n, 2, 3)
@@ -141,6 +170,8 @@ def simulate_spbn(profile: str = "p1", sigma_mm: float = 0.07, seed=0, *,
                     "k1_true": k1, "rate_hz": rate_hz, "length_mm": length_mm, "v1_mm_s": v1_mm_s,
                     "torsion": {"a_deg": torsion.a_deg, "b": torsion.b, "c": torsion.c, "d": torsion.d,
                                 "phi_max_deg": torsion.phi_max_deg, "advance_ref_mm": torsion.advance_ref_mm},
-                    "drop_fraction": float(drop_fraction)},
+                    "drop_fraction": float(drop_fraction),
+                    **({} if mismatch.is_none else {"k1_true": k1_true, "k1_filter": k1,
+                                                    "mismatch": mismatch.to_dict()})},
         source="simulated")
     return Simulation(log=log, truth=truth, params=params)
