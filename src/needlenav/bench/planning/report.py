@@ -194,24 +194,25 @@ def render_report(config, queries, entries, summary, st, records) -> str:
     L.append("")
     L.append("![Fig. 3.7 box plots](fig_3_7.png)\n")
     L.append("### Statistics (thesis: Friedman p < 0.05, then Wilcoxon matched pairs, Bonferroni)\n")
-    L.append("Friedman over the thesis's three methods (KSV, ellipsoidal, RG-RRT) and over all curvature-bounded "
+    L.append("Friedman over the thesis's three methods (`ksv-thesis`, ellipsoidal, RG-RRT) and over all curvature-bounded "
              "methods, on the entry points where every method in the test has a path (FR: on entry areas); post-hoc "
              "two-sided Wilcoxon KSV vs each method on the points both solved, p × (number of comparisons).\n")
     refs = [m for m in ("ksv", "ksv-thesis") if m in bounded]
     others = [m for m in bounded if m not in refs]
-    L.append("| metric | Friedman (thesis 3) p [n] | Friedman (all) p [n] | "
-             + " | ".join(f"{r} vs {o}: p_bonf [n]" for r in refs for o in others) + " |")
-    L.append("|" + "---|" * (3 + len(refs) * len(others)))
-    for key in FIG_KEYS + ("failure_rate",):
-        e = st["metrics"].get(key, {})
-        ft, fa = e.get("friedman_thesis_methods"), e.get("friedman_all_curvature_bounded")
-        cells = [f"{_p(ft['p'])} [{ft['n']}]" if ft else "–", f"{_p(fa['p'])} [{fa['n']}]" if fa else "–"]
-        for r in refs:
+    for r in refs:  # one table per reference: ours, then the thesis's KSV
+        L.append(f"Post-hoc Wilcoxon, `{r}` vs each baseline: p_bonf [n].\n")
+        L.append("| metric | Friedman (thesis 3) p [n] | Friedman (all) p [n] | "
+                 + " | ".join(f"vs {o}" for o in others) + " |")
+        L.append("|" + "---|" * (3 + len(others)))
+        for key in FIG_KEYS + ("failure_rate",):
+            e = st["metrics"].get(key, {})
+            ft, fa = e.get("friedman_thesis_methods"), e.get("friedman_all_curvature_bounded")
+            cells = [f"{_p(ft['p'])} [{ft['n']}]" if ft else "–", f"{_p(fa['p'])} [{fa['n']}]" if fa else "–"]
             for o in others:
                 pr = next((x for x in e.get(f"wilcoxon_{r}_vs", []) if x["other"] == o), None)
                 cells.append(f"{_p(pr['p_bonferroni'])} [{pr['n']}]" if pr else "–")
-        L.append(f"| {LABELS[key]} | " + " | ".join(cells) + " |")
-    L.append("")
+            L.append(f"| {LABELS[key]} | " + " | ".join(cells) + " |")
+        L.append("")
     for r in refs:
         whose = "the thesis's KSV" if r == "ksv-thesis" else "ours"
         L.append(f"### Does `{r}` ({whose}) beat every curvature-bounded baseline on F_cost and FR (p_bonf < 0.05)?\n")

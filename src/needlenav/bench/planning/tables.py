@@ -95,7 +95,8 @@ def failure_by_area(records, method: str) -> dict:
 def compute_stats(records: list[dict], methods: list[str]) -> dict:
     """Friedman + post-hoc Wilcoxon (KSV vs each) per metric and for FR; A*, Table 3.2/3.3, time ratios."""
     bounded = [m for m in methods if m != "astar"]
-    thesis_trio = [m for m in ("ksv", "ellipsoidal", "rg-rrt") if m in methods]
+    thesis_ksv = "ksv-thesis" if "ksv-thesis" in methods else "ksv"
+    thesis_trio = [m for m in (thesis_ksv, "ellipsoidal", "rg-rrt") if m in methods]
     res = {"metrics": {}}
     for key in METRIC_KEYS + ("failure_rate",):
         if key == "failure_rate":
