@@ -9,13 +9,12 @@ from needlenav.errors import NoFeasiblePathError
 from needlenav.geometry.polyline import densify, menger_curvature
 from needlenav.planning.planners.rg_rrt import (
     RGRRTPlanner,
-    arc_to,
-    root_cone_half_angle,
+    reachable_arcs,
     root_lead_length,
     sample_arc,
-    sample_root_heading,
 )
 from needlenav.planning.problem import NeedleSpec, PlanningProblem
+from needlenav.planning.reachability import reachable_cone_half_angle, sample_cone_heading
 from needlenav.planning.registry import get_planner
 from needlenav.planning.validity import FreeSpace
 from needlenav.planning.verify import verify_path
@@ -71,13 +70,13 @@ def test_arc_to_gives_curvature_length_and_reachability():
     t = np.tile([1.0, 0, 0], (3, 1))
     # q on a circle of radius 50 tangent to +x at the origin, quarter turn: (50, 50)
     q = np.array([50.0, 50.0, 0.0])
-    reach, kappa, length = arc_to(p, t, q, kmax=0.05)
+    reach, kappa, length = reachable_arcs(p, t, q, kmax=0.05)
     assert np.allclose(kappa, 1 / 50) and np.allclose(length, np.pi / 2 * 50) and reach.all()
-    reach, _, _ = arc_to(p, t, q, kmax=0.014)  # needs 0.02 > k_max: inside the torus, unreachable
+    reach, _, _ = reachable_arcs(p, t, q, kmax=0.014)  # needs 0.02 > k_max: inside the torus, unreachable
     assert not reach.any()
-    reach, _, _ = arc_to(p, t, np.array([-10.0, 1.0, 0.0]), kmax=1.0)  # behind the node
+    reach, _, _ = reachable_arcs(p, t, np.array([-10.0, 1.0, 0.0]), kmax=1.0)  # behind the node
     assert not reach.any()
-    reach, kappa, length = arc_to(p[:1], t[:1], np.array([7.0, 0, 0]), kmax=0.014)  # on the heading line
+    reach, kappa, length = reachable_arcs(p[:1], t[:1], np.array([7.0, 0, 0]), kmax=0.014)  # on the heading line
     assert reach[0] and kappa[0] == 0 and length[0] == pytest.approx(7.0)
 
 
@@ -89,7 +88,7 @@ def test_sample_arc_ends_at_the_sample_with_constant_curvature_and_reflected_hea
     assert r.max() <= 0.25
     d = q / np.linalg.norm(q)
     assert np.allclose(heading, 2 * (t @ d) * d - t)
-    _, kappa, _ = arc_to(p[None], t[None], q, 1.0)
+    _, kappa, _ = reachable_arcs(p[None], t[None], q, 1.0)
     perp = q - (q @ t) * t
     centre = perp / np.linalg.norm(perp) / kappa[0]
     assert np.allclose(np.linalg.norm(pts - centre, axis=1), 1 / kappa[0], atol=1e-6)
@@ -107,7 +106,7 @@ def test_sample_arc_polyline_has_the_arc_curvature_and_leaves_along_the_heading(
     phi = frac * np.arcsin(min(1.0, kmax * dist / 2)) * 0.999  # inside the reachable set
     q = np.array([5.0, -3.0, 1.0]) + dist * (np.cos(phi) * t + np.sin(phi) * (np.cos(az) * a + np.sin(az) * b))
     p = np.array([5.0, -3.0, 1.0])
-    reach, kappa, length = arc_to(p[None], t[None], q, kmax)
+    reach, kappa, length = reachable_arcs(p[None], t[None], q, kmax)
     assert reach[0]
     pts, heading = sample_arc(p, t, q, 0.5)
     path = np.vstack([p, pts])
@@ -123,11 +122,11 @@ def test_sample_arc_polyline_has_the_arc_curvature_and_leaves_along_the_heading(
 
 def test_root_heading_is_uniform_in_the_cone_where_the_target_is_reachable():
     ep, tp = np.array(ENTRY), np.array(TARGET)
-    alpha = root_cone_half_angle(ep, tp, 0.014)
+    alpha = reachable_cone_half_angle(ep, tp, 0.014)
     assert np.sin(alpha) == pytest.approx(0.014 * 38 / 2)
-    assert root_cone_half_angle(ep, ep + [200.0, 0, 0], 0.014) == pytest.approx(np.pi / 2)  # k D / 2 > 1
+    assert reachable_cone_half_angle(ep, ep + [200.0, 0, 0], 0.014) == pytest.approx(np.pi / 2)  # k D / 2 > 1
     rng = np.random.default_rng(5)
-    h = np.array([sample_root_heading(ep, tp, 0.014, rng) for _ in range(4000)])
+    h = np.array([sample_cone_heading(ep, tp, 0.014, rng) for _ in range(4000)])
     cos = h @ [1.0, 0, 0]
     assert np.allclose(np.linalg.norm(h, axis=1), 1)
     assert cos.min() >= np.cos(alpha) - 1e-12
@@ -136,7 +135,7 @@ def test_root_heading_is_uniform_in_the_cone_where_the_target_is_reachable():
     assert np.mean(u) == pytest.approx(0.5, abs=0.02) and np.mean(u < 0.25) == pytest.approx(0.25, abs=0.03)
     assert abs(np.mean(h[:, 1])) < 0.01 and abs(np.mean(h[:, 2])) < 0.01  # no preferred azimuth
     # TP lies in the reachable set of every drawn heading
-    reach, _, _ = arc_to(np.tile(ep, (len(h), 1)), h, tp, 0.014)
+    reach, _, _ = reachable_arcs(np.tile(ep, (len(h), 1)), h, tp, 0.014)
     assert reach.all()
 
 
@@ -224,7 +223,7 @@ def test_root_heading_lead_is_free_where_a_plain_draw_is_often_blocked():
     def lead_free(h):
         return free.points_free(densify(np.vstack([pb.entry, pb.entry + lead * h]), 0.1)).all()
 
-    plain = [lead_free(sample_root_heading(pb.entry, pb.target, 0.014, s)) for s in range(40)]
+    plain = [lead_free(sample_cone_heading(pb.entry, pb.target, 0.014, s)) for s in range(40)]
     assert 5 < sum(plain) < 35  # the scene blocks some headings and not others
     for seed in range(6):
         res = RGRRTPlanner(max_samples=150).plan(pb, seed)

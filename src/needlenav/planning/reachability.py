@@ -73,6 +73,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.frames import chord_frame
+
 REACHABLE, BEHIND, TORUS, BEYOND = 0, 1, 2, 3
 ZONE_NAMES = {REACHABLE: "reachable", BEHIND: "behind the tip", TORUS: "dead zone (horn torus)",
               BEYOND: "beside the tip beyond the turning circles"}
@@ -201,3 +203,26 @@ class PoseRegion:
     def describe(self) -> str:
         return (f"reachable set of the pose (r = {self.reach.radius_mm:.1f} mm) within an ellipsoid "
                 f"(minor semi-axis {self.semi_minor_mm:g} mm)")
+
+
+def reachable_cone_half_angle(entry, target, kmax: float) -> float:
+    """alpha (rad): the largest angle between a heading at EP and EP->TP for which TP is not in
+    the pose's TORUS dead zone, i.e. the single arc to TP has k_arc = 2 sin(psi) / D <= k_max:
+    sin alpha = min(1, k_max |TP - EP| / 2). The cone of tilted insertions (Fig. 3.2's theta)
+    worth trying from an entry point."""
+    D = float(np.linalg.norm(np.asarray(target, float) - np.asarray(entry, float)))
+    return float(np.arcsin(min(1.0, kmax * D / 2.0)))
+
+
+def sample_cone_heading(entry, target, kmax: float, rng) -> np.ndarray:
+    """Unit ndarray(3): a heading uniform by solid angle in the cone of half-angle
+    :func:`reachable_cone_half_angle` about EP->TP (cos theta uniform in [cos alpha, 1],
+    azimuth uniform); one draw of ``rng``'s random() for each."""
+    rng = np.random.default_rng(rng)
+    u, a, b, _ = chord_frame(np.asarray(entry, float), np.asarray(target, float), "z")
+    alpha = reachable_cone_half_angle(entry, target, kmax)
+    cos_t = 1.0 - rng.random() * (1.0 - np.cos(alpha))
+    sin_t = np.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+    az = 2.0 * np.pi * rng.random()
+    h = cos_t * u + sin_t * (np.cos(az) * a + np.sin(az) * b)
+    return h / np.linalg.norm(h)

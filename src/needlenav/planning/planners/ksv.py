@@ -69,6 +69,7 @@ from ..eop import EOPParams, optimise_raw_path_all
 from ..metrics import CostWeights, path_metrics
 from ..pose_planner import PoseParams, PosePlanner
 from ..problem import PathResult, PlanningProblem
+from ..reachability import reachable_cone_half_angle, sample_cone_heading
 from ..rrt_star import GridSampler, RRTStarParams, grow_raw_paths
 from ..search_volume import EllipsoidRegion, KinematicSearchVolume
 from ..validity import FreeSpace
@@ -272,20 +273,19 @@ class KSVPlanner:
         """Plan from the entry point with headings in the reachable cone (module docstring)."""
         p = self.params
         entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
-        u, a, b, L = chord_frame(entry, target, helper="z")
-        alpha = np.arcsin(min(1.0, problem.needle.kmax_per_mm * L / 2.0))
-        # uniform by solid angle in the cone: cos(theta) uniform in [cos(alpha), 1]
-        cos_t = 1.0 - rng.random(p.pose_headings) * (1.0 - np.cos(alpha))
-        theta = np.sort(np.arccos(np.clip(cos_t, -1.0, 1.0)))
-        phi = rng.uniform(0.0, 2.0 * np.pi, p.pose_headings)
+        kmax = problem.needle.kmax_per_mm
+        axis = (target - entry) / np.linalg.norm(target - entry)
+        headings = [sample_cone_heading(entry, target, kmax, rng) for _ in range(p.pose_headings)]
+        headings.sort(key=lambda h: -float(h @ axis))  # closest to the axis first
         planner = PosePlanner(PoseParams(cost=p.cost))
-        for t, f in zip(theta, phi):
-            h = np.cos(t) * u + np.sin(t) * (np.cos(f) * a + np.sin(f) * b)
+        for h in headings:
+            t = np.arccos(np.clip(float(h @ axis), -1.0, 1.0))
             best = planner.solve(problem, h, rng.spawn(1)[0]).best
             if best is not None:
                 info = {"attempt": f"pose fallback (heading {np.degrees(t):.1f} deg from EP->TP)",
                         "cost": best.metrics["cost"], "pose_stage": best.stage, "heading": h.tolist()}
                 return PathResult(points=best.points, curve=best.curve, timing_s={}, info=info), ""
+        alpha = reachable_cone_half_angle(entry, target, kmax)
         return None, (f"no verified path from {p.pose_headings} headings within {np.degrees(alpha):.1f} deg "
                       "of EP->TP")
 

@@ -86,9 +86,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import NoFeasiblePathError
-from ...geometry.frames import chord_frame
 from ...geometry.polyline import densify, triangle_curvature
+from ..pose_arcs import arc_point, arc_to
 from ..problem import PathResult, PlanningProblem
+from ..reachability import reachable_cone_half_angle, sample_cone_heading
 from ..validity import FreeSpace
 from ..verify import VERIFY_STEP_MM
 
@@ -104,75 +105,30 @@ def root_lead_length(kmax: float) -> float:
     return float(np.sqrt(2.0 * ROOT_LEAD_DEVIATION_MM / kmax))
 
 
-def arc_to(p: np.ndarray, t: np.ndarray, q: np.ndarray, kmax: float):
-    """Arcs from poses (p ndarray(N,3), unit t ndarray(N,3)) to one point q ndarray(3).
+def reachable_arcs(p: np.ndarray, t: np.ndarray, q: np.ndarray, kmax: float):
+    """Arcs from poses (p ndarray(N,3), unit t ndarray(N,3)) to one point q ndarray(3)
+    (:func:`..pose_arcs.arc_to`).
 
     Returns (reachable bool ndarray(N), curvature ndarray(N) mm^-1, length ndarray(N) mm):
     reachable = d·t > 0 and κ ≤ kmax (and q ≠ p), κ and L as in the module docstring.
     """
-    d = q - p
-    dist = np.linalg.norm(d, axis=1)
-    along = np.einsum("ij,ij->i", d, t)
-    perp = np.linalg.norm(d - along[:, None] * t, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kappa = np.where(dist > 0, 2.0 * perp / np.maximum(dist, 1e-12) ** 2, np.inf)
-        phi = np.arctan2(perp, along)
-        length = np.where(kappa > 1e-12, 2.0 * phi / np.maximum(kappa, 1e-300), dist)
-    reachable = (along > 0) & (kappa <= kmax) & (dist > 1e-9)
-    return reachable, kappa, length
+    kappa, _, length, along = arc_to(p, t, q)
+    dist = np.linalg.norm(q - p, axis=1)
+    return (along > 0) & (kappa <= kmax) & (dist > 1e-9), kappa, length
 
 
 def sample_arc(p: np.ndarray, t: np.ndarray, q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points ndarray(M,3) along the arc p(tangent t) -> q, p excluded, q included (exactly);
     and the unit heading ndarray(3) at q.
 
-    M = ceil(L / spacing) equal angle steps, so consecutive points (chords) are at most
-    ``spacing`` apart. Point at turning angle θ: p + r sin θ t + r (1 − cos θ) n, with n the
-    unit normal towards the centre and 1 − cos θ written 2 sin²(θ/2) (no cancellation on
-    nearly straight arcs).
+    M = ceil(L / spacing) equal arc-length steps, so consecutive points (chords) are at most
+    ``spacing`` apart (:func:`..pose_arcs.arc_point`).
     """
-    d = q - p
-    dist = np.linalg.norm(d)
-    along = float(d @ t)
-    perp_vec = d - along * t
-    perp = np.linalg.norm(perp_vec)
-    kappa = 2.0 * perp / dist**2
-    if kappa < 1e-9:
-        n = max(int(np.ceil(dist / spacing)), 1)
-        s = np.arange(1, n + 1) / n
-        pts = p + s[:, None] * d
-        pts[-1] = q
-        return pts, d / dist
-    normal = perp_vec / perp
-    r = 1.0 / kappa
-    phi = np.arctan2(perp, along)
-    length = 2.0 * phi * r
-    n = max(int(np.ceil(length / spacing)), 1)
-    theta = (np.arange(1, n + 1) / n) * 2.0 * phi
-    pts = p + r * np.sin(theta)[:, None] * t + (2.0 * r * np.sin(theta / 2.0) ** 2)[:, None] * normal
+    k, n, L, _ = arc_to(p, t, q)
+    m = max(int(np.ceil(float(L) / spacing)), 1)
+    pts, tangents = arc_point(p, t, n, k, float(L) * np.arange(1, m + 1) / m)
     pts[-1] = q
-    dhat = d / dist
-    heading = 2.0 * (t @ dhat) * dhat - t
-    return pts, heading / np.linalg.norm(heading)
-
-
-def root_cone_half_angle(entry: np.ndarray, target: np.ndarray, kmax: float) -> float:
-    """α (rad): the largest angle between a heading at EP and EP->TP with TP in its reachable
-    set, sin α = min(1, k_max ‖TP − EP‖ / 2)."""
-    return float(np.arcsin(min(1.0, kmax * float(np.linalg.norm(np.asarray(target) - np.asarray(entry))) / 2.0)))
-
-
-def sample_root_heading(entry: np.ndarray, target: np.ndarray, kmax: float, rng) -> np.ndarray:
-    """Unit ndarray(3): a heading uniform by solid angle in the cone of half-angle
-    :func:`root_cone_half_angle` about EP->TP (cos θ uniform in [cos α, 1], azimuth uniform)."""
-    rng = np.random.default_rng(rng)
-    u, a, b, _ = chord_frame(entry, target, "z")
-    alpha = root_cone_half_angle(entry, target, kmax)
-    cos_t = 1.0 - rng.random() * (1.0 - np.cos(alpha))
-    sin_t = np.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-    az = 2.0 * np.pi * rng.random()
-    h = cos_t * u + sin_t * (np.cos(az) * a + np.sin(az) * b)
-    return h / np.linalg.norm(h)
+    return pts, tangents[-1] / np.linalg.norm(tangents[-1])
 
 
 @dataclass(frozen=True)
@@ -214,10 +170,10 @@ class RGRRTPlanner:
         parent = np.full(cap, -1, dtype=np.int64)
         edges: list[np.ndarray | None] = [None]  # each node's arc points (parent excluded)
         lead = root_lead_length(kmax) if self.root_lead_mm is None else float(self.root_lead_mm)
-        heading0, draws = sample_root_heading(ep, tp, kmax, rng), 1
+        heading0, draws = sample_cone_heading(ep, tp, kmax, rng), 1
         while lead > 0 and draws < MAX_ROOT_DRAWS and not free.points_free(
                 densify(np.vstack([ep, ep + lead * heading0]), VERIFY_STEP_MM)).all():
-            heading0, draws = sample_root_heading(ep, tp, kmax, rng), draws + 1
+            heading0, draws = sample_cone_heading(ep, tp, kmax, rng), draws + 1
         pos[0], head[0] = ep, heading0
         n = 1
         goal_node = -1
@@ -226,7 +182,7 @@ class RGRRTPlanner:
             is_goal = rng.random() < self.goal_bias
             q = tp if is_goal else self._free_sample(free, lo, hi, rng)
             samples += 1
-            reach, _, length = arc_to(pos[:n], head[:n], q, kmax)
+            reach, _, length = reachable_arcs(pos[:n], head[:n], q, kmax)
             if not reach.any():
                 unreachable += 1
                 continue
@@ -252,7 +208,7 @@ class RGRRTPlanner:
                 "root_heading": heading0.tolist(), "root_draws": draws,
                 "root_angle_deg": float(np.degrees(np.arccos(np.clip(heading0 @ (tp - ep) / np.linalg.norm(tp - ep),
                                                                      -1.0, 1.0)))),
-                "root_cone_deg": float(np.degrees(root_cone_half_angle(ep, tp, kmax)))}
+                "root_cone_deg": float(np.degrees(reachable_cone_half_angle(ep, tp, kmax)))}
         if goal_node < 0:
             raise NoFeasiblePathError(f"rg-rrt: no free arc reached the target within {self.max_samples} samples "
                                       f"({n - 1} vertices, {unreachable} samples unreachable, "
