@@ -44,7 +44,15 @@ Choices where CONTRACTS §6 is silent: the curvature's "±15 %" is the amplitude
 sine (not a uniform draw); its period is 50 mm for both presets; the phase is uniform on
 [0, 2 pi); the draws are independent and in the order steering, torsion, phase.
 :meth:`Mismatch.to_dict` is what the simulators (and the closed loop) write into
-``params.toml`` ``[simulation] mismatch``; :func:`from_dict` reads it back.
+``params.toml`` ``[simulation] mismatch``; :func:`from_dict` reads it back;
+:meth:`Mismatch.simulation_table` gives the whole ``[simulation]`` entries of a run, and
+:func:`draw_for_seed` draws a preset on its own child stream of a run's seed.
+
+Sample by sample. The closed loop's true needle (``needles/pbn4/truth.py``) applies the
+same perturbations one command at a time: :meth:`Mismatch.lag_step` (:func:`lag_step`,
+one interval of :func:`first_order_lag`) and :meth:`Mismatch.slip_step`
+(:func:`slip_increment`, one row of :func:`slip_walk`). The batch functions are loops
+over these, so the two agree bit for bit on the same samples and draws.
 """
 
 from __future__ import annotations
@@ -57,10 +65,13 @@ import numpy as np
 
 from ..errors import BadInputError
 
-__all__ = ["Mismatch", "NONE", "PRESETS", "draw", "from_dict", "first_order_lag", "slip_walk", "child_rng"]
+__all__ = ["Mismatch", "NONE", "PRESETS", "draw", "draw_for_seed", "from_dict", "first_order_lag", "lag_step",
+           "slip_walk", "slip_increment", "child_rng"]
 
 #: stream key of the slip random walk (a child of the simulator's seed)
 SLIP_STREAM = 0x511
+#: stream key of :func:`draw_for_seed` (the closed loop's per-seed draw of a preset)
+DRAW_STREAM = 0x3D5
 
 
 @dataclass(frozen=True)
@@ -133,6 +144,39 @@ class Mismatch:
             return None
         return slip_walk(lengths, math.radians(self.slip_deg_per_sqrt_mm), rng)
 
+    # --- the same perturbations one sample at a time (the closed loop's true needle) -----
+    def lag_step(self, actual: np.ndarray, commanded_prev: np.ndarray, commanded: np.ndarray,
+                 h: float) -> np.ndarray:
+        """One sample of :meth:`lagged`: the lengths ndarray(N) after ``h`` seconds for the
+        command moving linearly from ``commanded_prev`` to ``commanded`` (:func:`lag_step`);
+        ``commanded`` itself when tau = 0. Stepping it through a log's rows gives
+        :meth:`lagged` of that log bit for bit."""
+        if self.lag_s == 0.0:
+            return commanded
+        return lag_step(actual, commanded_prev, commanded, h, self.lag_s)
+
+    @property
+    def slip_rad_per_sqrt_mm(self) -> float:
+        """sigma_s in rad / sqrt(mm) (the walk's unit inside the code)."""
+        return math.radians(self.slip_deg_per_sqrt_mm)
+
+    def slip_step(self, lengths_prev: np.ndarray, lengths: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """One row of :meth:`slip`'s random walk: the increment ndarray(N) rad of each
+        segment from the previous true lengths to these, for standard normals ``z``
+        ndarray(N) (:func:`slip_increment`). Without slip: zeros."""
+        if self.slip_deg_per_sqrt_mm == 0.0:
+            return np.zeros(np.shape(lengths))
+        return slip_increment(lengths_prev, lengths, self.slip_rad_per_sqrt_mm, z)
+
+    def simulation_table(self, k_filter: float, **settings) -> dict:
+        """The ``params.toml`` ``[simulation]`` entries of a run with this mismatch: the
+        caller's ``settings`` (e.g. ``preset="nominal", seed=3``; None values dropped, TOML
+        has no null), ``k_true`` (:meth:`true_k`), ``k_filter`` and ``mismatch``
+        (:meth:`to_dict`) — the keys the batch simulators write."""
+        out = {key: v for key, v in settings.items() if v is not None}
+        out.update({"k_true": self.true_k(k_filter), "k_filter": float(k_filter), "mismatch": self.to_dict()})
+        return out
+
     def to_dict(self) -> dict:
         """Plain floats, for ``params.toml`` ``[simulation] mismatch`` (round trip: :func:`from_dict`)."""
         return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -197,6 +241,23 @@ def draw(preset: str, rng=None) -> Mismatch:
                     curvature_phase_rad=phase, lag_s=p["lag_s"])
 
 
+def draw_for_seed(preset: str, seed) -> Mismatch:
+    """:func:`draw` of ``preset`` on the child stream :data:`DRAW_STREAM` of ``seed`` (an int,
+    SeedSequence or Generator; :func:`child_rng`), so that a run that draws its sensor
+    noise (or anything else) from ``seed`` itself gets a mismatch independent of it — the
+    closed loop's per-seed draw (CONTRACTS §6). Deterministic per seed."""
+    return draw(preset, child_rng(seed, DRAW_STREAM))
+
+
+def lag_step(l_prev: np.ndarray, u_prev: np.ndarray, u: np.ndarray, h: float, tau: float) -> np.ndarray:
+    """One sample of :func:`first_order_lag`: tau l' = u - l over ``h`` seconds with the input
+    linear from ``u_prev`` to ``u`` (slope g = (u - u_prev) / h, 0 when h = 0), from
+    l(0) = ``l_prev``:  l = u - tau g + (l_prev - u_prev + tau g) e^{-h / tau}  (tau > 0)."""
+    g = (u - u_prev) / h if h > 0 else 0.0
+    e = math.exp(-h / tau)
+    return u - tau * g + (l_prev - u_prev + tau * g) * e
+
+
 def first_order_lag(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
     """Response l ndarray(T, ...) of tau l' = u - l to the input u ndarray(T, ...), l(t0) = u(t0).
 
@@ -211,10 +272,7 @@ def first_order_lag(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
     out = np.empty_like(u)
     out[0] = u[0]
     for k in range(1, t.shape[0]):
-        h = t[k] - t[k - 1]
-        g = (u[k] - u[k - 1]) / h if h > 0 else 0.0
-        e = math.exp(-h / tau)
-        out[k] = u[k] - tau * g + (out[k - 1] - u[k - 1] + tau * g) * e
+        out[k] = lag_step(out[k - 1], u[k - 1], u[k], t[k] - t[k - 1], tau)
     return out
 
 
@@ -227,12 +285,20 @@ def slip_walk(lengths: np.ndarray, sigma_rad_per_sqrt_mm: float, rng) -> np.ndar
     rng = np.random.default_rng(rng)
     T, N = L.shape
     noise = rng.standard_normal((T, N))
-    adv = np.zeros((T, N))
-    adv[1:] = np.maximum(np.diff(L, axis=0), 0.0)
-    behind = L < L.max(axis=1, keepdims=True) - 1e-9
-    steps = np.where(behind, sigma_rad_per_sqrt_mm * np.sqrt(adv) * noise, 0.0)
-    steps[0] = 0.0
+    steps = np.zeros((T, N))
+    steps[1:] = slip_increment(L[:-1], L[1:], sigma_rad_per_sqrt_mm, noise[1:])
     return np.cumsum(steps, axis=0)
+
+
+def slip_increment(lengths_prev: np.ndarray, lengths: np.ndarray, sigma_rad_per_sqrt_mm: float,
+                   z: np.ndarray) -> np.ndarray:
+    """One row of :func:`slip_walk` (any leading axes, segments last): sigma sqrt(max(l_i -
+    l_i,prev, 0)) z_i for a segment behind the front (l_i < max_j l_j - 1e-9), else 0.
+    The walk's N(0, 1) draws ``z`` are the caller's: :func:`slip_walk` draws one per row and
+    segment, the first row's unused, and so does a stepper that wants the same stream."""
+    adv = np.maximum(lengths - lengths_prev, 0.0)
+    behind = lengths < lengths.max(axis=-1, keepdims=True) - 1e-9
+    return np.where(behind, sigma_rad_per_sqrt_mm * np.sqrt(adv) * z, 0.0)
 
 
 def child_rng(seed, key: int = SLIP_STREAM) -> np.random.Generator:

@@ -25,6 +25,14 @@ every segment at depth l has the twist the front had at l — follow-the-leader
 why this replaces per-segment accumulation: it keeps every segment's torsion continuous
 when the leading role passes between segments). An optional common initial twist
 ``initial_twist_deg`` is added to every segment (a real needle's unknown start roll).
+
+One physics, two drivers. The batch functions here are loops over per-sample steps —
+:func:`rear_step` (the RK4 sample of (4.24)), :class:`FrontTwist` (the follow-the-leader
+twist of one row), :func:`torsion_drive` (what drives it) and :func:`row_truth` (a row's
+state, tip poses and sensors) — and the closed loop's :class:`.truth.TrueNeedle` steps
+the same functions one command at a time, with the mismatch's one-sample forms
+(:meth:`Mismatch.lag_step`, :meth:`Mismatch.slip_step`). Split this way the batch's
+outputs are unchanged bit for bit.
 """
 
 from __future__ import annotations
@@ -129,46 +137,129 @@ def lengths_from_offsets(depth: np.ndarray, delta_v: np.ndarray, delta_h: np.nda
                      s + np.maximum(-dv, 0.0), s + np.maximum(-dh, 0.0)], axis=1)
 
 
+def rear_step(y: np.ndarray, lengths_prev: np.ndarray, lengths: np.ndarray, k: float, eps: float,
+              substeps: int = 4, k_factor=None) -> np.ndarray:
+    """One sample of (4.24) for the rear frame: (x, y, z, theta, psi) ndarray(5) at the
+    lengths ndarray(4) ``lengths_prev`` -> the pose ndarray(5) at ``lengths``.
+
+    The rear advances ds = l_r - l_r,prev (l_r = min_i l_i) in ``substeps`` classical RK4
+    steps of h = ds / substeps; delta_V = l1 - l3 and delta_H = l2 - l4 are linear in the
+    rear's arc length between the two samples (the stage at fraction f of the interval
+    sees delta_prev + f (delta - delta_prev)); ``k_factor`` (None, or depth s mm -> factor)
+    makes the steering coefficient k k_factor(s) at each stage's depth s. ds < 0 (the rear
+    withdrawn) integrates backwards along the same field; ds = 0 leaves the pose.
+    :func:`integrate_rear_pose` (the batch) and :class:`~.truth.TrueNeedle` (the closed
+    loop) both step with this one function.
+    """
+    lr0, lr1 = float(lengths_prev.min()), float(lengths.min())
+    dv0, dv1 = float(lengths_prev[0] - lengths_prev[2]), float(lengths[0] - lengths[2])
+    dh0, dh1 = float(lengths_prev[1] - lengths_prev[3]), float(lengths[1] - lengths[3])
+
+    # plain floats, not 5-vectors: the same IEEE operations in the same order as NumPy's
+    # elementwise ones (so the same numbers), at a fraction of the small-array overhead
+    def rate(th, ps, a, b, kk):
+        cth = math.cos(th)
+        return (cth * math.cos(ps), cth * math.sin(ps), -math.sin(th), kk * (a - eps * th), kk * (b - eps * ps))
+
+    def k_at(s):
+        return k if k_factor is None else k * k_factor(s)
+
+    x, yy, z, th, ps = (float(v) for v in y)
+    ds = lr1 - lr0
+    h = ds / substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    kk2 = k_at(lr0 + 0.0 * ds)
+    for j in range(substeps):
+        f0, f1 = j / substeps, (j + 0.5) / substeps
+        f2 = (j + 1) / substeps
+        a0, b0 = dv0 + f0 * (dv1 - dv0), dh0 + f0 * (dh1 - dh0)
+        a1, b1 = dv0 + f1 * (dv1 - dv0), dh0 + f1 * (dh1 - dh0)
+        a2, b2 = dv0 + f2 * (dv1 - dv0), dh0 + f2 * (dh1 - dh0)
+        # k at the stages' depths lr0 + f ds; the end of one sub-step is the start of the next
+        kk0, kk1, kk2 = kk2, k_at(lr0 + f1 * ds), k_at(lr0 + f2 * ds)
+        k1 = rate(th, ps, a0, b0, kk0)
+        k2 = rate(th + hh * k1[3], ps + hh * k1[4], a1, b1, kk1)
+        k3 = rate(th + hh * k2[3], ps + hh * k2[4], a1, b1, kk1)
+        k4 = rate(th + h * k3[3], ps + h * k3[4], a2, b2, kk2)
+        x, yy, z, th, ps = (v + h6 * (c1 + 2 * c2 + 2 * c3 + c4)
+                            for v, c1, c2, c3, c4 in zip((x, yy, z, th, ps), k1, k2, k3, k4))
+    return np.array([x, yy, z, th, ps])
+
+
 def integrate_rear_pose(lengths: np.ndarray, k: float, eps: float, substeps: int = 4,
                         k_factor=None) -> np.ndarray:
     """Integrate (4.24) for the rear frame; returns (x, y, z, theta, psi) ndarray(T, 5).
 
     lengths ndarray(T, 4) mm; the first row starts at the origin heading +x. Between rows
-    the offsets are linear in the rear's arc length; RK4 with ``substeps`` steps per row.
+    the offsets are linear in the rear's arc length; RK4 with ``substeps`` steps per row
+    (:func:`rear_step`, row after row).
     ``k_factor``: None, or a function of the rear's depth s (mm) -> factor, the steering
     coefficient being k k_factor(s) at each RK4 stage (mismatch: curvature with depth).
     """
     L = np.asarray(lengths, dtype=float)
     T = L.shape[0]
-    lr = L.min(axis=1)
-    dv = L[:, 0] - L[:, 2]
-    dh = L[:, 1] - L[:, 3]
     out = np.zeros((T, 5))
     y = np.zeros(5)
-
-    def rate(y, a, b, s):
-        th, ps = y[3], y[4]
-        kk = k if k_factor is None else k * k_factor(s)
-        return np.array([math.cos(th) * math.cos(ps), math.cos(th) * math.sin(ps), -math.sin(th),
-                         kk * (a - eps * th), kk * (b - eps * ps)])
-
     for t in range(1, T):
-        ds = lr[t] - lr[t - 1]
-        h = ds / substeps
-        for j in range(substeps):
-            f0, f1 = j / substeps, (j + 0.5) / substeps
-            f2 = (j + 1) / substeps
-            a0, b0 = dv[t - 1] + f0 * (dv[t] - dv[t - 1]), dh[t - 1] + f0 * (dh[t] - dh[t - 1])
-            a1, b1 = dv[t - 1] + f1 * (dv[t] - dv[t - 1]), dh[t - 1] + f1 * (dh[t] - dh[t - 1])
-            a2, b2 = dv[t - 1] + f2 * (dv[t] - dv[t - 1]), dh[t - 1] + f2 * (dh[t] - dh[t - 1])
-            s0, s1, s2 = (lr[t - 1] + f * ds for f in (f0, f1, f2))
-            k1 = rate(y, a0, b0, s0)
-            k2 = rate(y + 0.5 * h * k1, a1, b1, s1)
-            k3 = rate(y + 0.5 * h * k2, a1, b1, s1)
-            k4 = rate(y + h * k3, a2, b2, s2)
-            y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y = rear_step(y, L[t - 1], L[t], k, eps, substeps, k_factor)
         out[t] = y
     return out
+
+
+class FrontTwist:
+    """The follow-the-leader twist of the four-segment needle, one sample at a time.
+
+    State: the twist Phi at the needle's front (depth D = max_i l_i) and the history of
+    (D, Phi) laid down as the front reached new depth. :meth:`step` takes one row — the
+    lengths ndarray(N) mm, the signed tip offset of each segment ``drive`` ndarray(N)
+    (``sign_i delta_t,i``) and ``leading`` ndarray(N) bool — and returns phi ndarray(N) rad:
+
+        Phi += sum over leaders of  saturated_increment(Phi, drive_i) x (D - D_prev)+ / advance_ref_mm
+        (D, Phi) appended when D exceeds the last recorded depth, else the last entry's Phi updated
+        phi_i = interp(l_i; history)
+
+    Only the previous row and the history enter, so stepping row after row *is*
+    :func:`torsion_field` (which is a loop over this class): the closed loop's true needle
+    and the batch simulator share the torsion bit for bit. The history is kept in
+    doubling NumPy buffers (not lists re-converted every row), so a step costs O(log T)
+    however long the insertion; ``np.interp`` returns the same numbers either way.
+    """
+
+    def __init__(self, lengths0: np.ndarray, params: TorsionParams = TorsionParams()):
+        L0 = np.asarray(lengths0, dtype=float)
+        self.params = params
+        self._d = np.empty(64)
+        self._p = np.empty(64)
+        self._d[:2] = (float(L0.min()), float(L0.max()) + 1e-12)
+        self._p[:2] = (0.0, 0.0)
+        self._n = 2
+        self._prev_max = L0.max()
+        self.front = 0.0
+
+    def step(self, lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray) -> np.ndarray:
+        params = self.params
+        D = lengths.max()
+        # torsion is made where the needle cuts new tissue: per mm of the front's advance
+        advance = max(float(D - self._prev_max), 0.0)
+        self._prev_max = D
+        scale = advance / params.advance_ref_mm
+        lead = np.flatnonzero(leading)
+        if lead.size:
+            self.front += float(np.sum(saturated_increment(np.full(lead.size, self.front), drive[lead],
+                                                           params, scale)))
+        D = float(D)
+        n = self._n
+        if D > self._d[n - 1]:
+            if n == self._d.shape[0]:
+                self._d = np.concatenate([self._d, np.empty(n)])
+                self._p = np.concatenate([self._p, np.empty(n)])
+            self._d[n] = D
+            self._p[n] = self.front
+            self._n = n + 1
+        else:
+            self._p[n - 1] = self.front
+        return np.interp(lengths, self._d[:self._n], self._p[:self._n])
 
 
 def torsion_field(lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray,
@@ -176,7 +267,8 @@ def torsion_field(lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray,
     """Per-segment torsion phi ndarray(T, 4) (rad): one twist profile along the depth.
 
     lengths ndarray(T, N) mm; drive ndarray(T, N) the signed tip offset of each segment
-    (``sign_i delta_t,i``); leading ndarray(T, N) bool.
+    (``sign_i delta_t,i``); leading ndarray(T, N) bool. Row 0 is zero; rows 1.. are
+    :meth:`FrontTwist.step`.
 
     The front of the needle (depth D = max_i l_i) carries the current twist Phi. Each step
     it changes by the sum of the leaders' increments, each driven by its own offset
@@ -195,34 +287,48 @@ def torsion_field(lengths: np.ndarray, drive: np.ndarray, leading: np.ndarray,
     """
     L = np.asarray(lengths, dtype=float)
     T, N = L.shape
-    hist_d = [float(L[0].min()), float(L[0].max()) + 1e-12]
-    hist_p = [0.0, 0.0]
+    twist = FrontTwist(L[0], params)
     phi = np.zeros((T, N))
-    front = 0.0
     for t in range(1, T):
-        # torsion is made where the needle cuts new tissue: per mm of the front's advance
-        advance = max(float(L[t].max() - L[t - 1].max()), 0.0)
-        scale = advance / params.advance_ref_mm
-        lead = np.flatnonzero(leading[t])
-        if lead.size:
-            front += float(np.sum(saturated_increment(np.full(lead.size, front), drive[t, lead], params, scale)))
-        D = float(L[t].max())
-        if D > hist_d[-1]:
-            hist_d.append(D)
-            hist_p.append(front)
-        else:
-            hist_p[-1] = front
-        phi[t] = np.interp(L[t], hist_d, hist_p)
+        phi[t] = twist.step(L[t], drive[t], leading[t])
     return phi
+
+
+def torsion_drive(lengths: np.ndarray, theta: float, psi: float, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """What drives the twist in one row (module docstring): ``sign_i delta_t,i`` ndarray(4)
+    (mm, :func:`.model.tip_offsets`) and which segments lead, ndarray(4) bool
+    (l_i - l_r > 1e-9 mm)."""
+    drive = SEG_SIGN * tip_offsets(lengths, theta, psi, eps)
+    return drive, (lengths - lengths.min()) > 1e-9
 
 
 def torsion_for(lengths: np.ndarray, pose: np.ndarray, eps: float,
                 params: TorsionParams = TorsionParams(), initial_twist: float = 0.0) -> np.ndarray:
     """Per-segment torsion phi ndarray(T, 4) (rad) for an insertion (module docstring)."""
     L = np.asarray(lengths, dtype=float)
-    dt = np.stack([tip_offsets(L[t], pose[t, 3], pose[t, 4], eps) for t in range(L.shape[0])])
-    lead = (L - L.min(axis=1, keepdims=True)) > 1e-9
-    return torsion_field(L, SEG_SIGN[None, :] * dt, lead, params) + initial_twist
+    rows = [torsion_drive(L[t], pose[t, 3], pose[t, 4], eps) for t in range(L.shape[0])]
+    drive = np.stack([r[0] for r in rows])
+    lead = np.stack([r[1] for r in rows])
+    return torsion_field(L, drive, lead, params) + initial_twist
+
+
+def row_truth(pose5: np.ndarray, lengths: np.ndarray, phi: np.ndarray, k: float, eps: float,
+              offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One row of the truth in the insertion frame, from the rear pose ndarray(5), the true
+    lengths ndarray(4), the torsion ndarray(4) rad and this row's steering coefficient k:
+    the 15-state (:func:`.model.state_from_pose`), tip positions ndarray(4, 3), tip
+    rotations ndarray(4, 3, 3) (4.31)-(4.32) and noise-free sensor positions ndarray(4, 3)
+    q_i + R'_i d_i (4.39)."""
+    x = state_from_pose(pose5, lengths, phi, eps)
+    tip_pos = np.empty((N_SEG, 3))
+    tip_rot = np.empty((N_SEG, 3, 3))
+    sensors = np.empty((N_SEG, 3))
+    zero = np.zeros(3)
+    for i in range(N_SEG):
+        q, R = segment_point(x, i, k, eps, zero)
+        tip_pos[i], tip_rot[i] = q, R
+        sensors[i] = q + R @ offsets[i]
+    return x, tip_pos, tip_rot, sensors
 
 
 @dataclass(frozen=True)
@@ -264,14 +370,8 @@ def truth_from_lengths(t: np.ndarray, lengths: np.ndarray, needle: Pbn4Needle,
     tip_rot = np.empty((T, N_SEG, 3, 3))
     sensors = np.empty((T, N_SEG, 3))
     offs = needle.offsets()
-    zero = np.zeros(3)
     for r in range(T):
-        x = state_from_pose(pose[r], L[r], phi[r], eps)
-        states[r] = x
-        for i in range(N_SEG):
-            q, R = segment_point(x, i, k_rows[r], eps, zero)
-            tip_pos[r, i], tip_rot[r, i] = q, R
-            sensors[r, i] = q + R @ offs[i]
+        states[r], tip_pos[r], tip_rot[r], sensors[r] = row_truth(pose[r], L[r], phi[r], k_rows[r], eps, offs)
     return Pbn4Truth(t=np.asarray(t, dtype=float), lengths=L, states=states, tip_pos=tip_pos,
                      tip_rot=tip_rot, phi=phi, sensors=sensors)
 
