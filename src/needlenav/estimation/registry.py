@@ -4,8 +4,8 @@
 names its profiles (``simulate --profile``), its simulator, its geometric baseline and
 its filters, ``name -> (params, seed) -> PoseFilter``:
 
-* ``ekf`` — the model's own compiled EKF (:class:`~.needles.spbn.ekf.SpbnEKF`,
-  :func:`~.needles.pbn4.ekf.make_ekf`) on the sensor positions, with frozen-sample removal
+* ``ekf`` — the model's own compiled EKF (:class:`~.needles.spbn.ekf.SpbnEKF`, k1 in its
+  state; :func:`~.needles.pbn4.ekf.make_ekf` with ln k estimated on line) on the sensor positions, with frozen-sample removal
   and the confidence columns of :class:`~.filters.monitoring.MonitoredFilter`; 5-DoF axes
   in the log are not used;
 * ``ekf-gated`` — the sequential, per-sensor gated EKF (:class:`~.filters.sequential.GatedEKF`)
@@ -16,6 +16,9 @@ its filters, ``name -> (params, seed) -> PoseFilter``:
   Qp = 1e-2 and Qm = 1 mm^2, none of our roll fixes (:func:`~.needles.pbn4.ekf.make_thesis_ekf`;
   the thesis has no table for the four-segment filter, these are its in-gel settings).
   It overrides the file's Qp / Qm_mm2 / coupling_deg / gate;
+* ``ekf-fixed-k`` (pbn4 only) — ``ekf`` with the steering coefficient fixed at ``[needle] k``
+  (the four-segment ``ekf`` estimates ln k on line since issue 15; kept for the comparison
+  of docs/estimation_online.md);
 * ``ukf``, ``pf`` — the sequential unscented and particle filters (``seed``: ``--seed``);
   they use the 5-DoF axes when the log has them.
 
@@ -26,6 +29,8 @@ A new model is one more entry (its name must be in :data:`needlenav.estimation.d
 a new filter for a model one more line in its ``filters``. The implementations are
 imported when first used (:class:`Lazy`), so ``needlenav --help`` does not load numba or
 scipy.
+
+Every filter has an on-line form, one row at a time (:func:`needlenav.estimation.online.make_online`).
 
 ``make_filter(params, name, seed)`` and ``get_model(name)`` raise ``BadInputError`` for
 unknown names; a filter name that another model has but ``params.model`` lacks is bad
@@ -115,6 +120,7 @@ MODELS: Mapping[str, ModelEntry] = MappingProxyType({
             "ukf": Sequential("PoseUKF", "needles.pbn4.adapter:Pbn4Adapter"),
             "pf": Sequential("PosePF", "needles.pbn4.adapter:Pbn4Adapter"),
             "ekf-thesis": Lazy("needles.pbn4.ekf:make_thesis_ekf"),
+            "ekf-fixed-k": Lazy("needles.pbn4.ekf:make_monitored_ekf_fixed_k"),
         }),
 })
 

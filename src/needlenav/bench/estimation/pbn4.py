@@ -94,8 +94,11 @@ def _run_case(case: str, sigma: float, rep: int) -> list[dict]:
     # (filter, parameters, the filter for the run started 30 deg off). For the fixed filter
     # the first-sample roll initialisation is off in that run — it would simply replace the
     # 30 deg — so the wrong start really reaches the filter.
-    variants = {"ekf": (lambda p: make_ekf(p), sim.params,
-                        lambda p: Pbn4EKF(p, roll_init=False, common_prior=True, torsion_rate=True)),
+    # ekf = `estimate --filter ekf` (k estimated on line); ekf-fixed-k = the same filter with k fixed
+    variants = {"ekf": (lambda p: make_ekf(p, estimate_k=True), sim.params,
+                        lambda p: Pbn4EKF(p, roll_init=False, common_prior=True, torsion_rate=True, estimate_k=True)),
+                "ekf-fixed-k": (lambda p: make_ekf(p), sim.params,
+                                lambda p: Pbn4EKF(p, roll_init=False, common_prior=True, torsion_rate=True)),
                 "ekf-thesis": (make_thesis_ekf, sim.params, None)}  # `estimate --filter ekf-thesis`
     for name, (make, params, make_wrong) in variants.items():
         filt = make(params)

@@ -164,19 +164,110 @@ def confidence_columns(depth_mm: np.ndarray, d2: np.ndarray, dof: np.ndarray, ac
             "nis": nis_row, "low_confidence": low.astype(float)}
 
 
+class FrozenDetector:
+    """:func:`detect_frozen` row by row (it is causal): ``row(lengths ndarray(N), sensors
+    ndarray(N, 3), valid ndarray(N)) -> frozen ndarray(N) bool`` against each sensor's previous
+    present reading (frozen or not) and the encoder length it was read at."""
+
+    def __init__(self, n_seg: int, tol_mm: float = 1e-9, min_advance_mm: float = 1e-6):
+        self.last_p = np.full((n_seg, 3), np.nan)
+        self.last_l = np.full(n_seg, np.nan)
+        self.seen = np.zeros(n_seg, dtype=bool)
+        self.tol, self.min_adv = float(tol_mm), float(min_advance_mm)
+
+    def row(self, lengths: np.ndarray, sensors: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        same = np.all(np.abs(sensors - self.last_p) <= self.tol, axis=1)
+        moved = np.abs(lengths - self.last_l) > self.min_adv
+        frozen = valid & self.seen & same & moved
+        self.last_p[valid] = sensors[valid]
+        self.last_l[valid] = lengths[valid]
+        self.seen |= valid
+        return frozen
+
+
+class ConfidenceMonitor:
+    """:func:`confidence_columns` row by row (every rule of it is causal; tests check the two
+    agree): ``row(depth, d2, dof, accepted, pos_std, frozen) -> {"rejected", "frozen", "nis",
+    "low_confidence"}`` (floats) for one row, d2/dof/accepted/pos_std/frozen ndarray(N). The
+    windowed NIS keeps running sums in the same order as the batch's ``cumsum``, so the
+    comparison with the chi-square bound sees the same numbers."""
+
+    def __init__(self, n_seg: int, params: MonitorParams = MonitorParams()):
+        self.params = params
+        self.k = 0
+        self.run = np.zeros(n_seg, dtype=int)
+        self.depth0 = None
+        self.ref_depth = None
+        W = params.window
+        self.cs_n = [0.0] * (W + 1)     # ring of the last W + 1 running sums (cumsum order)
+        self.cs_d = [0] * (W + 1)
+        self.bounds: dict = {}
+
+    def _bound(self, dof: int) -> float:
+        if dof not in self.bounds:
+            self.bounds[dof] = float(chi2.ppf(0.999, dof))
+        return self.bounds[dof]
+
+    def row(self, depth: float, d2, dof, accepted, pos_std=None, frozen=None) -> dict:
+        p = self.params
+        d2 = np.asarray(d2, dtype=float)
+        dof = np.asarray(dof, dtype=int)
+        present = dof > 0
+        accepted = np.asarray(accepted, dtype=bool) & present
+        rejected = present & ~accepted
+        if self.depth0 is None:
+            self.depth0 = float(depth)
+        # (a) runs of consecutive rejections, carried over rows without the sensor's sample
+        self.run = np.where(present, np.where(rejected, self.run + 1, 0), self.run)
+        low = bool((self.run >= p.reacquire_after).any())
+        # (b) blind stretch since the last row with an accepted sample
+        if accepted.any():
+            self.ref_depth = float(depth)
+        ref = self.depth0 if self.ref_depth is None else self.ref_depth
+        low |= (depth - ref) > p.max_blind_mm
+        # (c) windowed NIS over the accepted samples
+        nis_row = float(np.where(accepted, d2, 0.0).sum())
+        dof_row = int(np.where(accepted, dof, 0).sum())
+        W = p.window
+        k = self.k
+        self.cs_n[(k + 1) % (W + 1)] = self.cs_n[k % (W + 1)] + nis_row
+        self.cs_d[(k + 1) % (W + 1)] = self.cs_d[k % (W + 1)] + dof_row
+        if k >= W - 1:
+            tot_d = self.cs_d[(k + 1) % (W + 1)] - self.cs_d[(k + 1 - W) % (W + 1)]
+            tot_n = self.cs_n[(k + 1) % (W + 1)] - self.cs_n[(k + 1 - W) % (W + 1)]
+            if tot_d > 0:
+                low |= tot_n > self._bound(tot_d)
+        # (d) the filter's own uncertainty
+        if pos_std is not None:
+            low |= bool(np.nan_to_num(np.asarray(pos_std, dtype=float), nan=np.inf).max() > p.max_pos_std_mm)
+        self.k = k + 1
+        fr = 0.0 if frozen is None else float(np.asarray(frozen, dtype=bool).sum())
+        return {"rejected": float(rejected.sum()), "frozen": fr, "nis": nis_row, "low_confidence": float(low)}
+
+
 class MonitoredFilter:
     """Wraps any pose filter whose ``run`` reports a per-row d2 in ``extras`` (``nis`` or
     ``mahalanobis_d2``) with frozen-sensor removal and the confidence columns; its gate is
     ``params.gate`` on the whole row (0 = off), so ``rejected`` counts the row's samples.
 
     Used for filters that do their own loop (the models' EKFs, ``--filter ekf``); the filters
-    of :mod:`.sequential` gate per sensor and produce the columns themselves.
+    of :mod:`.sequential` gate per sensor and produce the columns themselves. On line, the
+    same per row: :meth:`row_columns` (with :class:`FrozenDetector` and
+    :class:`ConfidenceMonitor`; ``needlenav.estimation.online``).
     """
 
     def __init__(self, inner, gate: float = 0.0, monitor: MonitorParams = MonitorParams()):
         self.inner = inner
         self.gate = float(gate)
         self.monitor = monitor
+
+    def row_inputs(self, d2row: float, present: np.ndarray):
+        """(d2 share ndarray(N), dof ndarray(N), accepted ndarray(N)) of one row, as :meth:`run`."""
+        dof = np.where(present, 3, 0)
+        row_rej = (self.gate > 0) & (d2row > self.gate)
+        accepted = present & ~row_rej
+        share = np.where(present, d2row / max(int(present.sum()), 1), 0.0)
+        return share, dof, accepted
 
     def run(self, log: InsertionLog):
         frozen = detect_frozen(log)

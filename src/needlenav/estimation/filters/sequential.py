@@ -22,7 +22,10 @@ extra EST.csv columns are :func:`monitoring.confidence_columns`'s.
 
 Filters: :class:`GatedEKF` (the EKF, sequential and gated; ``needlenav estimate --filter
 ekf-gated``), :class:`PoseUKF` (:mod:`.ukf`), :class:`PosePF` (:mod:`.particle`; ``seed``
-from ``--seed``). Each is ``Filter(adapter, seed)``; ``run(log) -> PoseTrack``.
+from ``--seed``). Each is ``Filter(adapter, seed)``; ``run(log) -> PoseTrack``, the loop over
+``row`` (one row: predict, gated updates, coupling, estimate) that the on-line estimator
+(:mod:`needlenav.estimation.online`) calls once per step, the adapter appending each row's
+inputs (``start`` / ``extend``) instead of preparing the whole log.
 """
 
 from __future__ import annotations
@@ -128,45 +131,73 @@ class _PoseFilterBase:
             return float(self.params.gate)
         return monitoring.gate_threshold(dof, self.p_false)
 
-    def run_states(self, log: InsertionLog):
-        """(states ndarray(T, n), tip std ndarray(T, N), extras dict) — insertion frame."""
+    def begin(self, prep, n_rows_hint: int = 0):
+        """Start a run from the adapter's prepared first row(s) ``prep`` (its x0, P0, R,
+        with_dir): the state, the gate thresholds and the per-sensor rejection runs."""
+        ad = self.adapter
+        self._prep_with_dir = prep.with_dir
+        self._skip_first = prep.skip_first
+        self._rows = [ad.sensor_rows(j, prep.with_dir) for j in range(ad.n_seg)]
+        self._thr = {}
+        self._run = np.zeros(ad.n_seg, dtype=int)
+        self._mask = np.zeros(prep.z.shape[1], dtype=np.bool_)
+        self._init(prep)
+
+    def row(self, k: int, z: np.ndarray, valid: np.ndarray):
+        """Row k (the adapter already holds its inputs): predict (k >= 1), the per-sensor gated
+        updates with re-acquisition, the coupling, the estimate. Returns (state ndarray(n),
+        tip std ndarray(N), d2 ndarray(N), dof ndarray(N), accepted ndarray(N))."""
+        ad = self.adapter
+        N = ad.n_seg
+        d2 = np.zeros(N)
+        dof = np.zeros(N, dtype=int)
+        acc = np.zeros(N, dtype=bool)
+        mask = self._mask
+        if k > 0:
+            self._predict(k)
+        if not (k == 0 and self._skip_first):
+            for j in range(N):
+                mask[:] = False
+                r = self._rows[j]
+                mask[r] = valid[r]
+                m = int(mask.sum())
+                if m == 0:
+                    continue
+                if m not in self._thr:
+                    self._thr[m] = self._threshold(m)
+                force = self._run[j] + 1 >= self.monitor.reacquire_after
+                dk, ok = self._update_sensor(z, mask, self._thr[m], self._prep_with_dir, force)
+                d2[j], dof[j], acc[j] = dk, m, ok
+                self._run[j] = 0 if ok else self._run[j] + 1
+        self._couple(k)
+        x, std = self._estimate()
+        return x, std, d2, dof, acc
+
+    def clean(self, log: InsertionLog):
+        """(log without its frozen samples and, with ``use_directions=False``, its axes; frozen
+        ndarray(T, N))."""
         frozen = monitoring.detect_frozen(log)
         if frozen.any():
             log = monitoring.drop_samples(log, frozen)
         if not self.use_directions and log.directions is not None:
             log = replace(log, directions=None)
+        return log, frozen
+
+    def run_states(self, log: InsertionLog):
+        """(states ndarray(T, n), tip std ndarray(T, N), extras dict) — insertion frame.
+        The loop over :meth:`row` (which the on-line estimator calls row by row)."""
+        log, frozen = self.clean(log)
         ad = self.adapter
         prep = ad.prepare(log)
         T, N = len(log), ad.n_seg
-        rows = [ad.sensor_rows(j, prep.with_dir) for j in range(N)]
-        thr = {}
         xs = np.empty((T, ad.n))
         stds = np.empty((T, N))
         d2 = np.zeros((T, N))
         dof = np.zeros((T, N), dtype=int)
         acc = np.zeros((T, N), dtype=bool)
-        run = np.zeros(N, dtype=int)
-        self._init(prep)
-        mask = np.zeros(prep.z.shape[1], dtype=np.bool_)
+        self.begin(prep)
         for k in range(T):
-            if k > 0:
-                self._predict(k)
-            if not (k == 0 and prep.skip_first):
-                for j in range(N):
-                    mask[:] = False
-                    r = rows[j]
-                    mask[r] = prep.valid[k, r]
-                    m = int(mask.sum())
-                    if m == 0:
-                        continue
-                    if m not in thr:
-                        thr[m] = self._threshold(m)
-                    force = run[j] + 1 >= self.monitor.reacquire_after
-                    dk, ok = self._update_sensor(prep.z[k], mask, thr[m], prep.with_dir, force)
-                    d2[k, j], dof[k, j], acc[k, j] = dk, m, ok
-                    run[j] = 0 if ok else run[j] + 1
-            self._couple(k)
-            xs[k], stds[k] = self._estimate()
+            xs[k], stds[k], d2[k], dof[k], acc[k] = self.row(k, prep.z[k], prep.valid[k])
         extras = monitoring.confidence_columns(prep.depth, d2, dof, acc, stds, frozen, self.monitor)
         return xs, stds, extras
 

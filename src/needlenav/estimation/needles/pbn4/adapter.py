@@ -77,7 +77,8 @@ class Pbn4Adapter:
     default_particles = DEFAULT_PARTICLES
 
     def __init__(self, params: EstimationParams, direction_std_deg: float = fd.DEFAULT_DIRECTION_STD_DEG):
-        self.cfg = make_ekf(params)
+        # k fixed: the UKF and PF keep [needle] k (only the EKF estimates ln k on line)
+        self.cfg = make_ekf(params, estimate_k=False)
         self.params = params
         self.n = self.cfg.n_state
         self.angle_states = np.zeros(self.n, dtype=np.bool_)
@@ -96,6 +97,25 @@ class Pbn4Adapter:
         self.L, self.dlr = L, dlr
         z, valid, self.R, with_dir = fd.append_direction_rows(log, self.cfg.M, z, valid, self.cfg.R, self.var_u)
         return Prepared(z, valid, x0, P0, with_dir, skip, L.min(axis=1))
+
+    def start(self, row: InsertionLog) -> Prepared:
+        """On line: :meth:`prepare` of the first row (a one-row log); :meth:`extend` appends
+        the next rows' inputs."""
+        prep = self.prepare(row)
+        self._with_dir = prep.with_dir
+        self.L, self.dlr = [self.L[0]], [float(self.dlr[0])]
+        return prep
+
+    def extend(self, row: InsertionLog):
+        """On line: append one row's inputs (a one-row log; the same arithmetic as
+        :meth:`prepare`'s over the whole log: dl_r = l_r(k) - l_r(k-1)). Returns (z ndarray(m),
+        valid ndarray(m), depth) of the row."""
+        L, _, z, valid = self.cfg.inputs(row)
+        self.dlr.append(float(L[0].min() - self.L[-1].min()))
+        self.L.append(L[0])
+        if self._with_dir:
+            z, valid, _, _ = fd.append_direction_rows(row, self.cfg.M, z, valid, self.cfg.R, self.var_u)
+        return z[0], valid[0], float(L[0].min())
 
     def _scale(self, k):
         return max(self.dlr[k], 0.0) / ADVANCE_REF_MM

@@ -56,3 +56,17 @@ RATE_QP = math.radians(0.018) ** 2
 #: would change with the rate).
 THESIS_QP = 1e-2
 THESIS_QM_MM2 = 1.0
+
+#: the steering coefficient on line (``estimate_k``): the state is ln k (dimensionless: its
+#: variance is the relative variance (sigma_k / k)^2, and k stays > 0). Prior std 0.5 on ln k:
+#: the closed loop's truth is off by up to ×0.6..×1.4 (CONTRACTS §6, severe) and the bench's
+#: mismatch table tries ×0.5 and ×2 (ln 2 = 0.69, 1.4 prior std), all inside 2 std.
+LOGK_P0 = 0.5 ** 2
+#: its random walk per 0.1 mm of the rear's advance (scaled like the pose's, SCALED_STATES):
+#: std 0.008 per 0.1 mm, i.e. 0.025 per mm — about the steepest change of ln k per mm of the
+#: closed loop's nominal preset (curvature ±15 % over a 50 mm period: 0.15 x 2 pi / 50 =
+#: 0.019 per mm), so the walk can follow tissue that steers differently with depth. Measured
+#: (docs/estimation_online.md): 4e-6 .. 4e-4 all learn a constant k×0.5..×2; larger values
+#: follow curvature-with-depth better and cost a little roll accuracy without mismatch
+#: (helix roll p95 2.34 deg with k fixed, 2.37 / 2.48 / 2.58 deg at 4e-6 / 6.4e-5 / 1.6e-4).
+LOGK_QP = 0.008 ** 2

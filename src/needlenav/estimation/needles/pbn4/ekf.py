@@ -54,6 +54,22 @@ Fix, in four parts, each derived from that analysis (none fitted to a test inser
   update already does this, so its measured effect is nil (docs/estimation_pbn4.md); it
   keeps the start independent of a badly chosen P0 or initial roll.
 
+Steering coefficient on line (``estimate_k=True``; ``needlenav estimate --filter ekf``)
+-----------------------------------------------------------------------------------------
+As thesis (4.13) carries k1 in the sPBN's state, the four-segment filter carries ln k as
+its last state, a random walk (per 0.1 mm of the rear's advance, like the pose's noise:
+:data:`.defaults.LOGK_QP`, prior :data:`.defaults.LOGK_P0` around ``[needle] k``). ln k, not
+k: k stays positive, and the Jacobians need no division by k — q depends on k only through
+kappa_V = k (delta_V - eps theta), kappa_H = k (delta_H - eps psi), so
+d q / d ln k = H_dV (delta_V - eps theta) + H_dH (delta_H - eps psi) (:func:`k_columns`), and
+d theta' / d ln k = kappa_V dl_r, d psi' / d ln k = kappa_H dl_r (:func:`step_full`). k is
+observable only while the needle steers (an offset delta != 0); with the segments flush it
+random-walks and its variance grows. With k fixed, a truth steering ×2 (the bench's mismatch
+table) left roll p95 at 19.5 deg and E_t 0.19 mm on the helix; with ln k estimated, 2.5 deg
+and 0.021 mm, and no change without mismatch (docs/estimation_online.md). The extra EST.csv
+column ``k_per_mm2`` is exp(ln k). ``--filter ekf-fixed-k`` is the filter with k fixed.
+The UKF/PF/gated adapters keep k fixed (:mod:`.adapter`).
+
 ``Pbn4EKF(params, roll_init=False, common_prior=False)`` with a scalar ``Qp`` is the
 thesis's filter as written; :func:`make_thesis_ekf` (``--filter ekf-thesis``) sets it up with
 the thesis's own values (§4.3.2: Qp = 1e-2, Qm = 1 mm^2), the baseline of the benchmark.
@@ -89,6 +105,8 @@ from .defaults import (
     DEFAULT_QM_MM2,
     DEFAULT_QP,
     DIFFERENTIAL_ROLL_STD,
+    LOGK_P0,
+    LOGK_QP,
     RATE_P0,
     RATE_QP,
     SCALED_STATES,
@@ -98,25 +116,57 @@ from .defaults import (
 
 
 @njit(cache=True)
-def step(x, l_new, l_old, dl_r, k, eps):
-    """(f(x), F) of the filter's process model over one row: the transition (4.36)-(4.37) of
-    the 15 states and, when x has a 16th (the common torsion rate omega), follow-the-leader:
+def step_full(x, l_new, l_old, dl_r, k, eps, irate, ik):
+    """(f(x), F) of the filter's process model over one row, for any of its state layouts.
+
+    The transition (4.36)-(4.37) of the 15 states with the steering coefficient ``k``; when
+    ``irate >= 0`` the common torsion rate omega = x[irate] and follow-the-leader:
     phi_i = Phi(l_i), so segment i twists by omega times its *own* advance,
-    phi_i += omega (l_i(k+1) - l_i(k)) (a segment pushed ahead twists faster); omega is a
-    random walk. l_new, l_old ndarray(4) the encoder lengths of rows k+1 and k."""
+    phi_i += omega (l_i(k+1) - l_i(k)) (a segment pushed ahead twists faster), omega a random
+    walk; when ``ik >= 0`` the state x[ik] = ln k (k estimated on line, a random walk) and
+    ``k`` must be exp(x[ik]): then d theta'/d ln k = kappa_V dl_r and d psi'/d ln k =
+    kappa_H dl_r (theta' = theta + k (delta_V - eps theta) dl_r, 4.24), the only rows of
+    f that depend on k. l_new, l_old ndarray(4) the encoder lengths of rows k+1 and k."""
     n = x.shape[0]
     N = pm.N_STATE
     xn = np.empty(n)
     F = np.eye(n)
     xn[:N] = pm.transition(x[:N], l_new, dl_r, k, eps)
     F[:N, :N] = pm.transition_jacobian(x[:N], dl_r, k, eps)
-    if n > N:
+    if irate >= 0:
         for i in range(pm.N_SEG):
             dli = l_new[i] - l_old[i]
-            xn[pm.IPHI + i] += x[N] * dli
-            F[pm.IPHI + i, N] = dli
-        xn[N] = x[N]
+            xn[pm.IPHI + i] += x[irate] * dli
+            F[pm.IPHI + i, irate] = dli
+        xn[irate] = x[irate]
+    if ik >= 0:
+        kv, kh = pm.curvatures(x[pm.IDV], x[pm.IDH], x[pm.ITH], x[pm.IPS], k, eps)
+        F[pm.ITH, ik] = kv * dl_r
+        F[pm.IPS, ik] = kh * dl_r
+        xn[ik] = x[ik]
     return xn, F
+
+
+@njit(cache=True)
+def step(x, l_new, l_old, dl_r, k, eps):
+    """(f(x), F) of the 15-state filter, or of the 16-state one with the common torsion
+    rate omega appended (:func:`step_full` with k fixed)."""
+    return step_full(x, l_new, l_old, dl_r, k, eps, pm.N_STATE if x.shape[0] > pm.N_STATE else -1, -1)
+
+
+@njit(cache=True)
+def k_columns(x, eps, H, G, ik):
+    """Fill column ``ik`` (the state ln k) of the sensor Jacobian H and the tip Jacobian G
+    ndarray(12, n) from their delta_V, delta_H columns: q depends on k only through
+    kappa_V = k (delta_V - eps theta) and kappa_H = k (delta_H - eps psi), and
+    dq/d delta_V = k dq/d kappa_V, so dq/d ln k = k (dq/dkappa_V (delta_V - eps theta) +
+    dq/dkappa_H (delta_H - eps psi)) = H_dV (delta_V - eps theta) + H_dH (delta_H - eps psi)
+    (no division by k)."""
+    av = x[pm.IDV] - eps * x[pm.ITH]
+    ah = x[pm.IDH] - eps * x[pm.IPS]
+    for r in range(pm.N_MEAS):
+        H[r, ik] = H[r, pm.IDV] * av + H[r, pm.IDH] * ah
+        G[r, ik] = G[r, pm.IDV] * av + G[r, pm.IDH] * ah
 
 
 def advance_noise(Qs: np.ndarray, Qc: np.ndarray, dl_r: float) -> np.ndarray:
@@ -127,46 +177,72 @@ def advance_noise(Qs: np.ndarray, Qc: np.ndarray, dl_r: float) -> np.ndarray:
 
 
 @njit(cache=True)
-def _run(x0, P0, Qs, Qc, R, dlr, Lnew, z, valid, k, eps, offsets, gate, skip_first, xs, stds, d2s):
-    """The filter loop. ``x0`` has 15 states, or 16 with the common torsion rate
-    omega (rad/mm of depth) appended (:func:`step`). ``stds[t, i]`` = sqrt(trace(G_i P G_i^T)) with the tip Jacobian G_i
-    evaluated with H at the predicted state (they differ from the posterior's by the size
-    of one update, far below the reported precision)."""
+def filter_row(first, x, P, Q, Qs, Qc, R, dl_r, l_new, l_old, z, valid, k, eps, offsets, gate, skip_update,
+               irate, ik, H, G, angle_rows, std_out):
+    """One row of the filter, in place on x ndarray(n), P ndarray(n, n): unless ``first``, the
+    prediction over the rear advance ``dl_r`` with Q = Qc + max(dl_r, 0) / ADVANCE_REF_MM Qs
+    (:func:`advance_noise`, written into the scratch ``Q``); then, unless ``skip_update``, the
+    update with the row's z ndarray(12), valid ndarray(12). Returns the update's d2 (0 when
+    skipped). ``std_out[i]`` = sqrt(trace(G_i P G_i^T)) with the tip Jacobian G_i evaluated
+    with H at the predicted state (they differ from the posterior's by the size of one update,
+    far below the reported precision). ``irate``/``ik``: the torsion-rate and ln k states
+    (-1 = absent; :func:`step_full`); with ln k, h and f use k = exp(x[ik]) — its prior value
+    in the prediction, the predicted one in the update. ``H``, ``G`` ndarray(12, n) scratch.
+    This is the filter: :func:`_run` (batch) and :class:`Pbn4Online` (on line) both call it."""
+    n = x.shape[0]
+    N = pm.N_STATE
+    kk = math.exp(x[ik]) if ik >= 0 else k
+    if not first:
+        xn, F = step_full(x, l_new, l_old, dl_r, kk, eps, irate, ik)
+        # process noise per 0.1 mm of the rear's advance (advance_noise, compiled)
+        scale = max(dl_r, 0.0) / ADVANCE_REF_MM
+        for a in range(n):
+            for b in range(n):
+                Q[a, b] = Qc[a, b] + scale * Qs[a, b]
+        predict_step(x, P, xn, F, Q)
+        if ik >= 0:
+            kk = math.exp(x[ik])
+    hx = pm.measurement_and_tip_jacobians(x[:N], kk, eps, offsets, H, G)
+    if ik >= 0:
+        k_columns(x, eps, H, G, ik)
+    d2 = 0.0
+    if not skip_update:
+        d2 = update_step(x, P, z, hx, H, R, valid, angle_rows, gate)
+    for i in range(pm.N_SEG):
+        tr = 0.0
+        for a in range(3):
+            r = 3 * i + a
+            for b in range(n):
+                gb = G[r, b]
+                if gb != 0.0:
+                    acc = 0.0
+                    for c in range(n):
+                        acc += P[b, c] * G[r, c]
+                    tr += gb * acc
+        std_out[i] = math.sqrt(max(tr, 0.0))
+    return d2
+
+
+@njit(cache=True)
+def _run(x0, P0, Qs, Qc, R, dlr, Lnew, z, valid, k, eps, offsets, gate, skip_first, irate, ik, xs, stds, d2s):
+    """The batch filter: :func:`filter_row` over every row of the log (one compiled loop)."""
     T = z.shape[0]
     n = x0.shape[0]
-    N = pm.N_STATE
     Q = Qc.copy()
     x = x0.copy()
     P = P0.copy()
     angle_rows = np.zeros(pm.N_MEAS, dtype=np.bool_)
     H = np.zeros((pm.N_MEAS, n))
     G = np.zeros((pm.N_MEAS, n))
+    std = np.zeros(pm.N_SEG)
     for t in range(T):
-        if t > 0:
-            xn, F = step(x, Lnew[t], Lnew[t - 1], dlr[t], k, eps)
-            # process noise per 0.1 mm of the rear's advance (advance_noise, compiled)
-            scale = max(dlr[t], 0.0) / ADVANCE_REF_MM
-            for a in range(n):
-                for b in range(n):
-                    Q[a, b] = Qc[a, b] + scale * Qs[a, b]
-            predict_step(x, P, xn, F, Q)
-        hx = pm.measurement_and_tip_jacobians(x[:N], k, eps, offsets, H, G)
-        if not (t == 0 and skip_first):
-            d2s[t] = update_step(x, P, z[t], hx, H, R, valid[t], angle_rows, gate)
+        tp = t - 1 if t > 0 else 0
+        d2s[t] = filter_row(t == 0, x, P, Q, Qs, Qc, R, dlr[t], Lnew[t], Lnew[tp], z[t], valid[t], k, eps,
+                            offsets, gate, t == 0 and skip_first, irate, ik, H, G, angle_rows, std)
         for j in range(n):
             xs[t, j] = x[j]
         for i in range(pm.N_SEG):
-            tr = 0.0
-            for a in range(3):
-                r = 3 * i + a
-                for b in range(n):
-                    gb = G[r, b]
-                    if gb != 0.0:
-                        acc = 0.0
-                        for c in range(n):
-                            acc += P[b, c] * G[r, c]
-                        tr += gb * acc
-            stds[t, i] = math.sqrt(max(tr, 0.0))
+            stds[t, i] = std[i]
     return x
 
 
@@ -199,24 +275,37 @@ class Pbn4EKF:
     """The four-segment EKF for ``params`` (model "pbn4"); ``run(log) -> PoseTrack``.
 
     ``roll_init`` / ``common_prior``: the roll fix (module docstring); both default on.
+    ``torsion_rate``: the common torsion-rate state omega (index 15). ``estimate_k``: the
+    state ln k (last index) — the steering coefficient estimated on line (module docstring,
+    "Steering coefficient on line").
+
+    State layout: the 15 states of (4.33), then omega (when on), then ln k (when on).
+    ``[filter] Qp`` / ``P0``: a scalar (every state), or 15 values (the added states get
+    their defaults, :data:`.defaults.RATE_QP`, :data:`.defaults.LOGK_QP` ...), or 15 plus
+    the first of the added states, or all of them.
     """
 
     def __init__(self, params: EstimationParams, roll_init: bool = True, common_prior: bool = True,
-                 common_fraction: float = COMMON_FRACTION, torsion_rate: bool = False):
+                 common_fraction: float = COMMON_FRACTION, torsion_rate: bool = False, estimate_k: bool = False):
         if params.model != "pbn4":
             raise BadInputError(f"{params.source}: model {params.model!r} is not 'pbn4'")
         self.params = params
         self.roll_init = bool(roll_init)
         self.common_prior = bool(common_prior)
         self.torsion_rate = bool(torsion_rate)
-        self.n_state = pm.N_STATE + (1 if self.torsion_rate else 0)
+        self.estimate_k = bool(estimate_k)
+        self.irate = pm.N_STATE if self.torsion_rate else -1
+        self.n_state = pm.N_STATE + int(self.torsion_rate) + int(self.estimate_k)
+        self.ik = self.n_state - 1 if self.estimate_k else -1
         self.needle = pm.Pbn4Needle(radius_mm=params.radius_mm, k=params.k,
                                     sensor_offsets_mm=np.asarray(params.sensor_offsets_mm, float))
         self.k, self.eps = float(params.k), self.needle.eps
+        if self.estimate_k and not self.k > 0:
+            raise BadInputError(f"{params.source}: [needle] k: must be > 0 when the filter estimates "
+                                f"ln k, got {self.k!r}")
         self.offsets = self.needle.offsets()
-        qp = self._state_vector(params, "Qp", RATE_QP)
-        default_qp = np.append(DEFAULT_QP, RATE_QP) if self.torsion_rate else DEFAULT_QP
-        self.Q = np.diag(default_qp if qp is None else qp)
+        qp = self._state_vector(params, "Qp", [RATE_QP, LOGK_QP])
+        self.Q = np.diag(self._defaults(DEFAULT_QP, [RATE_QP, LOGK_QP]) if qp is None else qp)
         if self.common_prior and common_fraction > 0:
             # torsion is shared: followers take the leader's twist, so most of each step's
             # torsion change is common to the four segments
@@ -224,9 +313,8 @@ class Pbn4EKF:
             q = np.diag(self.Q)[b]
             s = np.sqrt(q)
             self.Q[b, b] = common_fraction * np.outer(s, s) + (1.0 - common_fraction) * np.diag(q)
-        p0 = self._state_vector(params, "P0", RATE_P0)
-        default_p0 = np.append(DEFAULT_P0, RATE_P0) if self.torsion_rate else DEFAULT_P0
-        self.P0_diag = default_p0.copy() if p0 is None else p0
+        p0 = self._state_vector(params, "P0", [RATE_P0, LOGK_P0])
+        self.P0_diag = self._defaults(DEFAULT_P0, [RATE_P0, LOGK_P0]) if p0 is None else p0
         self.M = M = np.asarray(params.insertion_frame, dtype=float)
         Rm = M[:3, :3]
         qm = DEFAULT_QM_MM2 if params.Qm_mm2 is None else params.Qm_mm2
@@ -237,12 +325,21 @@ class Pbn4EKF:
         self.qm_scalar = float(np.trace(R3) / 3.0)
         self.gate = float(params.gate)
 
-    def _state_vector(self, params: EstimationParams, name: str, rate_default: float):
-        """``Qp``/``P0`` per state: 15 values (the thesis's states; the rate state, when on,
-        gets its default) or 16 (rate state included); a scalar applies to all."""
+    def _added(self, values):
+        """The defaults of the added states (omega, ln k) that are on, in state order."""
+        return [v for v, on in zip(values, (self.torsion_rate, self.estimate_k)) if on]
+
+    def _defaults(self, base: np.ndarray, values) -> np.ndarray:
+        return np.append(base, self._added(values))
+
+    def _state_vector(self, params: EstimationParams, name: str, values):
+        """``Qp``/``P0`` per state: a scalar applies to all; 15 values (the thesis's states)
+        or 15 plus the first j added states get the remaining added states' defaults."""
         v = getattr(params, name)
-        if v is not None and np.ndim(v) == 1 and self.torsion_rate and np.shape(v)[0] == pm.N_STATE:
-            return np.append(np.asarray(v, dtype=float), rate_default)
+        added = self._added(values)
+        if v is not None and np.ndim(v) == 1 and pm.N_STATE <= np.shape(v)[0] < self.n_state:
+            j = np.shape(v)[0] - pm.N_STATE
+            return np.append(np.asarray(v, dtype=float), added[j:])
         return params.check_state_vector(name, self.n_state)
 
     def split_q(self):
@@ -250,7 +347,9 @@ class Pbn4EKF:
         scaled = np.zeros(self.n_state, dtype=bool)
         scaled[list(SCALED_STATES)] = True
         if self.torsion_rate:
-            scaled[pm.N_STATE] = True
+            scaled[self.irate] = True
+        if self.estimate_k:
+            scaled[self.ik] = True   # k varies with depth (tissue): its walk is per mm, as the pose's
         mask = np.outer(scaled, scaled)
         return np.where(mask, self.Q, 0.0), np.where(mask, 0.0, self.Q)
 
@@ -275,8 +374,7 @@ class Pbn4EKF:
         """(x0, P0, skip_first_update) for the first row (module docstring)."""
         phi0 = math.radians(self.params.initial_roll_deg)
         x0 = pm.state_from_pose(np.zeros(5), L[0], np.full(4, phi0), self.eps)
-        if self.torsion_rate:
-            x0 = np.append(x0, 0.0)
+        x0 = np.append(x0, self._added([0.0, math.log(self.k) if self.k > 0 else 0.0]))
         P0 = np.diag(self.P0_diag)
         skip = False
         if self.roll_init:
@@ -297,7 +395,7 @@ class Pbn4EKF:
 
     # -- run ----------------------------------------------------------------------------
     def run_states(self, log: InsertionLog):
-        """(states ndarray(T, 15), tip pos std ndarray(T, 4), d2 ndarray(T)) in the insertion frame."""
+        """(states ndarray(T, n), tip pos std ndarray(T, 4), d2 ndarray(T)) in the insertion frame."""
         L, dlr, z, valid = self.inputs(log)
         x0, P0, skip = self.initial(L, z, valid)
         T = len(log)
@@ -306,21 +404,35 @@ class Pbn4EKF:
         d2s = np.zeros(T)
         Qs, Qc = self.split_q()
         _run(x0, P0, Qs, Qc, self.R, dlr, L, z, valid, self.k, self.eps, self.offsets,
-             self.gate, skip, xs, stds, d2s)
+             self.gate, skip, self.irate, self.ik, xs, stds, d2s)
         return xs, stds, d2s
+
+    def k_of(self, xs: np.ndarray) -> np.ndarray | None:
+        """The steering coefficient of states ndarray(T, n) (mm^-2), None when k is fixed."""
+        return np.exp(xs[:, self.ik]) if self.estimate_k else None
 
     def run(self, log: InsertionLog) -> PoseTrack:
         xs, stds, d2s = self.run_states(log)
-        return states_to_track(log.t, xs, self.needle, self.params.insertion_frame, stds,
-                               extras={"mahalanobis_d2": d2s})
+        return self.to_track(log.t, xs, stds, d2s)
+
+    def to_track(self, t, xs, stds, d2s) -> PoseTrack:
+        """PoseTrack (tracker frame) of the filter's states; extras ``mahalanobis_d2`` and, when
+        k is estimated, ``k_per_mm2``."""
+        ks = self.k_of(xs)
+        extras = {"mahalanobis_d2": d2s}
+        if ks is not None:
+            extras["k_per_mm2"] = ks
+        return states_to_track(t, xs, self.needle, self.params.insertion_frame, stds, extras=extras, k=ks)
 
 
-def make_ekf(params: EstimationParams) -> Pbn4EKF:
-    """The four-segment filter of ``needlenav estimate --filter ekf``: the 15 states of
-    (4.33) plus the common torsion rate, with the roll initialisation and the common-mode
-    prior (the full fix). ``Pbn4EKF(params)`` alone is the 15-state filter (with the
+def make_ekf(params: EstimationParams, estimate_k: bool = False) -> Pbn4EKF:
+    """The four-segment filter with the full roll fix: the 15 states of (4.33) plus the common
+    torsion rate, the roll initialisation and the common-mode prior; with ``estimate_k`` also
+    ln k — which is what ``needlenav estimate --filter ekf`` runs (:func:`make_monitored_ekf`).
+    (``estimate_k`` defaults off so that ``make_ekf(params)`` stays the 16-state filter its
+    callers and tests know; the registered filter asks for it explicitly.) ``Pbn4EKF(params)`` alone is the 15-state filter (with the
     initialisation and common-mode prior), which the UKF/PF adapters build on."""
-    return Pbn4EKF(params, roll_init=True, common_prior=True, torsion_rate=True)
+    return Pbn4EKF(params, roll_init=True, common_prior=True, torsion_rate=True, estimate_k=estimate_k)
 
 
 def thesis_params(params: EstimationParams) -> EstimationParams:
@@ -340,19 +452,33 @@ def make_thesis_ekf(params: EstimationParams, seed: int = 0) -> Pbn4EKF:
 
 
 def make_monitored_ekf(params: EstimationParams, seed: int = 0) -> MonitoredFilter:
-    """``needlenav estimate --filter ekf`` for "pbn4": :func:`make_ekf`'s filter on the sensor
-    positions with frozen-sample removal and the confidence columns (``seed`` unused)."""
-    return MonitoredFilter(make_ekf(params), gate=params.gate)
+    """``needlenav estimate --filter ekf`` for "pbn4": :func:`make_ekf`'s filter with ln k
+    estimated on line, on the sensor positions, with frozen-sample removal and the confidence
+    columns (``seed`` unused)."""
+    return MonitoredFilter(make_ekf(params, estimate_k=True), gate=params.gate)
 
 
-def states_to_track(t, xs, needle: pm.Pbn4Needle, insertion_frame, stds=None, extras=None) -> PoseTrack:
-    """15-states ndarray(T, 15) (insertion frame) -> PoseTrack in the tracker frame."""
+def make_monitored_ekf_fixed_k(params: EstimationParams, seed: int = 0) -> MonitoredFilter:
+    """``needlenav estimate --filter ekf-fixed-k`` for "pbn4": :func:`make_monitored_ekf` with
+    the steering coefficient fixed at ``[needle] k`` (the filter before k was estimated, 16
+    states; kept so the comparison in docs/estimation_online.md can be rerun; ``seed`` unused)."""
+    return MonitoredFilter(make_ekf(params, estimate_k=False), gate=params.gate)
+
+
+def states_to_track(t, xs, needle: pm.Pbn4Needle, insertion_frame, stds=None, extras=None, k=None) -> PoseTrack:
+    """States ndarray(T, >=15) (insertion frame) -> PoseTrack in the tracker frame; ``k``
+    ndarray(T) the steering coefficient of each row (k estimated) or None (``needle.k``)."""
     M = np.asarray(insertion_frame, dtype=float)
     T = xs.shape[0]
     pos = np.empty((T, pm.N_SEG, 3))
     rot = np.empty((T, pm.N_SEG, 3, 3))
+    zero = np.zeros(3)
     for r in range(T):
-        pos[r], rot[r] = pm.tip_poses(xs[r], needle)
+        if k is None:
+            pos[r], rot[r] = pm.tip_poses(xs[r], needle)
+        else:
+            for i in range(pm.N_SEG):
+                pos[r, i], rot[r, i] = pm.segment_point(xs[r], i, float(k[r]), needle.eps, zero)
     pos_tr = apply_inverse_transform(M, pos)
     quat = rotation_to_quaternion(rotate_frames_inverse(M, rot))
     roll = np.degrees(xs[:, pm.IPHI:pm.IPHI + 4])
@@ -366,22 +492,27 @@ def run_reference(filt: Pbn4EKF, log: InsertionLog) -> np.ndarray:
     x0, P0, skip = filt.initial(L, z, valid)
     n = filt.n_state
     ekf = ExtendedKalmanFilter(n, pm.N_MEAS, x0, P0, filt.Q, filt.R, gate=filt.gate)
-    k, eps, offs = filt.k, filt.eps, filt.offsets
+    eps, offs, irate, ik = filt.eps, filt.offsets, filt.irate, filt.ik
+
+    def kk(x):
+        return math.exp(x[ik]) if ik >= 0 else filt.k
 
     def h(x):
-        return pm.measurement(x[:pm.N_STATE], k, eps, offs)
+        return pm.measurement(x[:pm.N_STATE], kk(x), eps, offs)
 
     def H(x):
         out = np.zeros((pm.N_MEAS, n))
-        out[:, :pm.N_STATE] = pm.measurement_jacobian(x[:pm.N_STATE], k, eps, offs)[1]
+        out[:, :pm.N_STATE] = pm.measurement_jacobian(x[:pm.N_STATE], kk(x), eps, offs)[1]
+        if ik >= 0:
+            k_columns(x, eps, out, np.zeros((pm.N_MEAS, n)), ik)
         return out
 
     out = np.zeros((len(log), n))
     for t in range(len(log)):
         if t > 0:
             ekf.Q = filt.q_for(dlr[t])
-            ekf.predict(None, lambda x, u, t=t: step(x, L[t], L[t - 1], dlr[t], k, eps)[0],
-                        lambda x, u, t=t: step(x, L[t], L[t - 1], dlr[t], k, eps)[1])
+            ekf.predict(None, lambda x, u, t=t: step_full(x, L[t], L[t - 1], dlr[t], kk(x), eps, irate, ik)[0],
+                        lambda x, u, t=t: step_full(x, L[t], L[t - 1], dlr[t], kk(x), eps, irate, ik)[1])
         if not (t == 0 and skip):
             ekf.update(z[t], h, H, valid=valid[t])
         out[t] = ekf.x

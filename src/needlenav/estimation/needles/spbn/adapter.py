@@ -24,7 +24,7 @@ from ...filters.particle import matrix_sqrt
 from ...filters.protocol import Prepared
 from .. import five_dof as fd
 from . import model as sm
-from .ekf import SpbnEKF, coupling_lags, coupling_row
+from .ekf import FollowLag, SpbnEKF, coupling_lags, coupling_row
 
 #: particles of the particle filter by default
 DEFAULT_PARTICLES = 1000
@@ -107,6 +107,36 @@ class SpbnAdapter:
         P0 = self.cfg.initial_covariance(log)
         z, valid, self.R, with_dir = fd.append_direction_rows(log, self.cfg.M, z, valid, self.cfg.R, self.var_u)
         return Prepared(z, valid, x0, P0, with_dir, False, log.lengths.min(axis=1))
+
+    def start(self, row: InsertionLog) -> Prepared:
+        """On line: :meth:`prepare` of the first row (a one-row log); :meth:`extend` appends
+        the next rows' inputs (the follow-the-leader lag row by row, :class:`.ekf.FollowLag`)."""
+        prep = self.prepare(row)
+        self._with_dir = prep.with_dir
+        self._lag = FollowLag()
+        self._lag.push(row.lengths[0])
+        self._last = (float(row.t[0]), row.lengths[0].copy())
+        self.ds, self.dd, self.dt = [0.0], [0.0], [0.0]
+        self.lead_a, self.tau = [bool(self.lead_a[0])], [float(self.tau[0])]
+        return prep
+
+    def extend(self, row: InsertionLog):
+        """On line: append one row's inputs (a one-row log) — the increments of
+        :meth:`SpbnEKF.inputs` and the lag of :func:`.ekf.coupling_lags` for that row.
+        Returns (z ndarray(m), valid ndarray(m), depth) of the row."""
+        t_prev, L_prev = self._last
+        L = row.lengths[0]
+        self.ds.append(float(L.min() - L_prev.min()))
+        self.dd.append(float((L[0] - L[1]) - (L_prev[0] - L_prev[1])))
+        self.dt.append(float(row.t[0] - t_prev))
+        la, tau = self._lag.push(L)
+        self.lead_a.append(la)
+        self.tau.append(tau)
+        self._last = (float(row.t[0]), L.copy())
+        _, _, _, z, valid, _ = self.cfg.inputs(row)
+        if self._with_dir:
+            z, valid, _, _ = fd.append_direction_rows(row, self.cfg.M, z, valid, self.cfg.R, self.var_u)
+        return z[0], valid[0], float(L.min())
 
     def sensor_rows(self, j: int, with_dir: bool) -> np.ndarray:
         return fd.sensor_rows(j, self.n_seg, with_dir)

@@ -165,47 +165,96 @@ def coupling_row(G, lead_a, tau):
 
 
 @njit(cache=True)
+def filter_row(first, x, P, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a_k, tau_k, r_c,
+               lead_from_state, G, std_out):
+    """One row of the filter, in place on x ndarray(11), P ndarray(11, 11): unless ``first``,
+    the prediction over the row's encoder increments (ds, dd, dt); the update with z
+    ndarray(6), valid ndarray(6); then, when ``r_c > 0``, the follow-the-leader
+    pseudo-measurement with the lag ``tau_k`` (the leader from the state, or ``lead_a_k``
+    when ``lead_from_state`` is False). Returns the sensor update's d2; ``std_out[i]`` =
+    sqrt(trace(J_i P J_i^T)) of segment i's tip position at the posterior. ``G``
+    ndarray(1, 11) scratch. :func:`_run` (batch) and :class:`SpbnOnline` both call it."""
+    angle_rows = np.zeros(sm.N_MEAS, dtype=np.bool_)
+    if not first:
+        F = sm.transition_jacobian(x, ds, dd, dt, eps)
+        xn = sm.transition(x, ds, dd, dt, eps)
+        predict_step(x, P, xn, F, Q)
+    hx, H = sm.measurement_and_jacobian(x, eps, offsets)
+    d2 = update_step(x, P, z, hx, H, R, valid, angle_rows, gate)
+    if r_c > 0.0:
+        # Follow-the-leader (thesis 4.3.1): the rear has the torsion the leader had
+        # tau mm of cruise ago, phi_r = phi_l(l - tau) ~ phi_l - tau dphi_l (first order).
+        la = sm.leads_a(x, eps) if lead_from_state else lead_a_k
+        ir, il = coupling_row(G[0], la, tau_k)
+        hc = np.zeros(1)
+        hc[0] = x[ir] - x[il] + tau_k * x[il + 1]
+        update_step(x, P, np.zeros(1), hc, G, np.full((1, 1), r_c), np.ones(1, dtype=np.bool_),
+                    np.ones(1, dtype=np.bool_), 0.0)
+    _, J = sm.measurement_and_jacobian(x, eps, np.zeros((2, 3)))
+    for i in range(2):
+        # trace of J_i P J_i^T for the 3 position rows of segment i
+        tr = 0.0
+        for r in range(3 * i, 3 * i + 3):
+            for a in range(sm.N_STATES):
+                if J[r, a] != 0.0:
+                    acc = 0.0
+                    for b in range(sm.N_STATES):
+                        acc += P[a, b] * J[r, b]
+                    tr += J[r, a] * acc
+        std_out[i] = math.sqrt(max(tr, 0.0))
+    return d2
+
+
+@njit(cache=True)
 def _run(x0, P0, Q, R, ds, dd, dt, z, valid, eps, offsets, gate, lead_a, tau, r_c, lead_from_state,
          xs, stds, d2s):
+    """The batch filter: :func:`filter_row` over every row (one compiled loop)."""
     T = z.shape[0]
     x = x0.copy()
     P = P0.copy()
-    angle_rows = np.zeros(sm.N_MEAS, dtype=np.bool_)
-    zero_off = np.zeros((2, 3))
-    zc = np.zeros(1)
-    hc = np.zeros(1)
-    Rc = np.full((1, 1), r_c)
     G = np.zeros((1, sm.N_STATES))
-    vc = np.ones(1, dtype=np.bool_)
-    ac = np.ones(1, dtype=np.bool_)
+    std = np.zeros(2)
     for k in range(T):
-        if k > 0:
-            F = sm.transition_jacobian(x, ds[k], dd[k], dt[k], eps)
-            xn = sm.transition(x, ds[k], dd[k], dt[k], eps)
-            predict_step(x, P, xn, F, Q)
-        hx, H = sm.measurement_and_jacobian(x, eps, offsets)
-        d2s[k] = update_step(x, P, z[k], hx, H, R, valid[k], angle_rows, gate)
-        if r_c > 0.0:
-            # Follow-the-leader (thesis 4.3.1): the rear has the torsion the leader had
-            # tau mm of cruise ago, phi_r = phi_l(l - tau) ~ phi_l - tau dphi_l (first order).
-            la = sm.leads_a(x, eps) if lead_from_state else lead_a[k]
-            ir, il = coupling_row(G[0], la, tau[k])
-            hc[0] = x[ir] - x[il] + tau[k] * x[il + 1]
-            update_step(x, P, zc, hc, G, Rc, vc, ac, 0.0)
+        d2s[k] = filter_row(k == 0, x, P, Q, R, ds[k], dd[k], dt[k], z[k], valid[k], eps, offsets, gate,
+                            lead_a[k], tau[k], r_c, lead_from_state, G, std)
         for j in range(x.shape[0]):
             xs[k, j] = x[j]
-        _, J = sm.measurement_and_jacobian(x, eps, zero_off)
-        for i in range(2):
-            # trace of J_i P J_i^T for the 3 position rows of segment i
-            tr = 0.0
-            for r in range(3 * i, 3 * i + 3):
-                for a in range(sm.N_STATES):
-                    if J[r, a] != 0.0:
-                        acc = 0.0
-                        for b in range(sm.N_STATES):
-                            acc += P[a, b] * J[r, b]
-                        tr += J[r, a] * acc
-            stds[k, i] = math.sqrt(max(tr, 0.0))
+        stds[k, 0] = std[0]
+        stds[k, 1] = std[1]
+
+
+class FollowLag:
+    """:func:`coupling_lags` row by row, for the on-line filters: ``push(t, lengths ndarray(2))
+    -> (lead_a, tau)`` of the row just pushed, the same arithmetic as :func:`follow_lag`
+    (clock = the rear's insertion length) on the rows pushed so far — which is all
+    :func:`follow_lag` looks at for that row (it is causal)."""
+
+    def __init__(self):
+        self.clock = np.empty(64)
+        self.front = np.empty(64)
+        self.n = 0
+
+    def push(self, lengths: np.ndarray) -> tuple[bool, float]:
+        L = np.asarray(lengths, dtype=float)
+        k = self.n
+        if k == self.clock.shape[0]:
+            self.clock = np.concatenate([self.clock, np.empty(k)])
+            self.front = np.concatenate([self.front, np.empty(k)])
+        rear = float(L.min())
+        self.clock[k] = rear
+        self.front[k] = max(float(L.max()), self.front[k - 1]) if k else float(L.max())
+        self.n = k + 1
+        t, front = self.clock, self.front
+        j = min(int(np.searchsorted(front[:k + 1], rear, side="left")), k + 1)
+        jm, jj = max(j - 1, 0), min(j, k)
+        f0, f1 = front[jm], front[jj]
+        w = (rear - f0) / (f1 - f0) if f1 > f0 else 0.0
+        if 0 < j <= k:
+            tstar = t[jm] + w * (t[jj] - t[jm])
+        else:
+            tstar = t[0] if j == 0 else t[k]
+        lag = max(t[k] - tstar, 0.0)
+        return bool(L[0] >= L[1]), min(lag, MAX_FOLLOW_LAG_MM)
 
 
 class SpbnEKF:

@@ -12,6 +12,15 @@ For segment A at sample k (and symmetrically for B) with sensor point P_k:
    difference with P_k); the distance to the plane is what the text describes.
 4. (4.47) its projection P_hat on Q_k gives x = v, y = unit(P_hat - P_k), z = x × y.
 
+On line (:class:`OnlineGeometricSpbn`, ``make_online(params, "geometric")``) only rows <= k
+exist, so the causal variant (:func:`causal_frame`) takes v = unit(P_k - P_bar) with P_bar the
+mean of the *past* samples over the previous ``window_mm`` (the same window behind instead of
+ahead) and searches the other sensor's samples of rows <= k only. The rear segment's plane
+has been crossed by the leader's past trace, so its pose is as defined as offline; the
+leader's plane has not been reached by the rear yet, so the leader's pose is undefined
+unless the segments are within ``plane_tol_mm`` of each other — the method's causal limit,
+not a defect of the port. :func:`run_geometric_online` is the loop over the step.
+
 Where it cannot define a pose (``defined`` False, NaN in the track): fewer than 3
 future samples in the window (the end of the insertion), |P_bar - P_k| < 1 mm, the
 other sensor's trace never comes within ``plane_tol_mm`` of Q_k (the segments are not
@@ -104,4 +113,91 @@ def run_geometric_spbn(log: InsertionLog, params: EstimationParams, window_mm: f
         defined[:, i] = ok
     track = PoseTrack(t=log.t.copy(), position=pos, quaternion=quat, roll_deg=roll, pos_std_mm=None,
                       extras={"1_defined": defined[:, 0].astype(float), "2_defined": defined[:, 1].astype(float)})
+    return GeometricResult(track=track, defined=defined)
+
+
+def causal_frame(k, points, valid, other_points, other_valid, depth, window_mm=WINDOW_MM, plane_tol_mm=1.0):
+    """The sensor frame ndarray(3, 3) at row k from rows <= k only (module docstring), or None.
+    points/other_points ndarray(>=k+1, 3), valid/other_valid ndarray(>=k+1) bool, depth ndarray(>=k+1)."""
+    if not valid[k]:
+        return None
+    past = valid[:k] & (depth[:k] >= depth[k] - window_mm)
+    if past.sum() < 3:
+        return None
+    d = points[k] - points[:k][past].mean(axis=0)
+    dn = np.linalg.norm(d)
+    if dn < 1.0:
+        return None
+    v = d / dn
+    Q = other_points[:k + 1][other_valid[:k + 1]]
+    if Q.shape[0] == 0:
+        return None
+    dist = (Q - points[k]) @ v
+    i = int(np.argmin(np.abs(dist)))
+    if abs(dist[i]) > plane_tol_mm:
+        return None
+    yv = Q[i] - dist[i] * v - points[k]
+    yn = np.linalg.norm(yv)
+    if yn < 0.2:
+        return None
+    y = yv / yn
+    return np.stack([v, y, np.cross(v, y)], axis=1)
+
+
+class OnlineGeometricSpbn:
+    """The causal geometric pose of the two-segment needle one row at a time (module
+    docstring): ``step(t, lengths, sensors, directions=None) -> StepEstimate`` (tracker frame,
+    NaN where undefined, extras ``1_defined``, ``2_defined``; k None)."""
+
+    def __init__(self, params: EstimationParams, window_mm: float = WINDOW_MM):
+        from ...online import RowChecker
+        self.rows = RowChecker(2)
+        self.params = params
+        self.M = np.asarray(params.insertion_frame, dtype=float)
+        self.offsets = np.asarray(params.sensor_offsets_mm, dtype=float)
+        self.window = float(window_mm)
+        self.pts = np.zeros((64, 2, 3))
+        self.valid = np.zeros((64, 2), dtype=bool)
+        self.depth = np.zeros(64)
+        self.k = 0
+
+    def step(self, t, lengths, sensors, directions=None):
+        from ...online import StepEstimate
+        row = self.rows.row(t, lengths, sensors, directions)
+        k = self.k
+        if k == self.depth.shape[0]:
+            self.pts = np.concatenate([self.pts, np.zeros_like(self.pts)])
+            self.valid = np.concatenate([self.valid, np.zeros_like(self.valid)])
+            self.depth = np.concatenate([self.depth, np.zeros_like(self.depth)])
+        self.pts[k] = apply_transform(self.M, np.nan_to_num(row.sensors[0]))
+        self.valid[k] = row.valid[0]
+        self.depth[k] = float(row.lengths[0].min())
+        self.k = n = k + 1
+        pos = np.full((2, 3), np.nan)
+        quat = np.full((2, 4), np.nan)
+        roll = np.full(2, np.nan)
+        ok = np.zeros(2, dtype=bool)
+        Rm, tm = self.M[:3, :3], self.M[:3, 3]
+        for i in range(2):
+            o = 1 - i
+            Rs = causal_frame(k, self.pts[:n, i], self.valid[:n, i], self.pts[:n, o], self.valid[:n, o],
+                              self.depth[:n], self.window)
+            if Rs is None:
+                continue
+            rel = self.offsets[o] - self.offsets[i]
+            Rtip = Rs @ rot_x(-np.arctan2(rel[2], rel[1]))
+            pos[i] = (self.pts[k, i] - Rtip @ self.offsets[i] - tm) @ Rm
+            quat[i] = rotation_to_quaternion(rotate_frames_inverse(self.M, Rtip[None]))[0]
+            roll[i] = Rotation.from_matrix(Rtip).as_euler(EULER_SEQ, degrees=True)[0]
+            ok[i] = True
+        return StepEstimate(t=float(row.t[0]), position=pos, quaternion=quat, roll_deg=roll,
+                            pos_std_mm=np.full(2, np.nan), k=None,
+                            extras={"1_defined": float(ok[0]), "2_defined": float(ok[1])})
+
+
+def run_geometric_online(log: InsertionLog, params: EstimationParams) -> GeometricResult:
+    """The causal geometric pose over a whole log: the loop over :class:`OnlineGeometricSpbn`."""
+    from ...online import run_online, track_of
+    track = track_of(run_online(OnlineGeometricSpbn(params), log))
+    defined = np.stack([track.extras["1_defined"] > 0, track.extras["2_defined"] > 0], axis=1)
     return GeometricResult(track=track, defined=defined)
