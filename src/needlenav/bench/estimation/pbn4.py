@@ -43,7 +43,7 @@ from .timing import timed
 
 CASES = ("planar-c", "planar-s", "helix", "helix-tight", "paired")
 SIGMAS = (0.07, 0.14, 0.21, 0.28)
-METHODS = ("ekf", "ekf-thesis", "geometric")
+METHODS = ("ekf", "ekf-fixed-k", "ekf-thesis", "geometric")
 SKIP_MM = 10.0
 THESIS_RMSE = (0.57, 0.04, 0.07)
 COLUMNS = ["method", "case", "sigma_mm", "repetition", "e_t_median_mm", "e_t_p95_mm", "roll_median_deg",
@@ -191,7 +191,8 @@ def _report(summary, cfg) -> str:
     L = ["", "# Four-segment PBN (§4.3.2, §4.4.2, §4.5.2)", "",
          f"Cases {', '.join(cfg['cases'])} × σ {', '.join(f'{s:.2f}' for s in cfg['sigmas'])} mm × "
          f"{cfg['repetitions']} repetition(s); medians over runs; errors over all four tips after the first "
-         f"{cfg['skip_mm']:.0f} mm. `ekf` = the filter with the roll fix, `ekf-thesis` = the thesis's "
+         f"{cfg['skip_mm']:.0f} mm. `ekf` = the filter with the roll fix and k estimated on line (`estimate --filter ekf`), "
+         "`ekf-fixed-k` = the same with k fixed at its nominal value, `ekf-thesis` = the thesis's "
          "15-state filter as written (Qp = 1e-2, Qm = 1 mm², no fix), `geometric` = centre-line method "
          "where defined. Files: pbn4/results.csv, pbn4/summary.json.", "",
          "| σ [mm] | method | E_t median [mm] | E_t p95 [mm] | roll median [deg] | roll p95 [deg] | "
