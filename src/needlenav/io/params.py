@@ -28,6 +28,10 @@ frame would silently change the needle's geometry.
 The number of segments per model is :data:`N_SEGMENTS` (``spbn``: 2, ``pbn4``: 4); the
 per-state lengths of ``Qp``/``P0`` are checked by the model's filter, which knows its
 state size (see ``needlenav.estimation.registry``).
+
+``[live]`` (live tracking, CONTRACTS §7) is read by :func:`read_live_settings` only, so the
+estimation parameters stay what they were: ``sensor_devices = ["…", …]`` names the
+OpenIGTLink TRANSFORM device of each segment's sensor (default ``Sensor{i}ToTracker``).
 """
 
 from __future__ import annotations
@@ -201,3 +205,45 @@ def format_params(p: EstimationParams) -> str:
 def write_params(path: str | os.PathLike, p: EstimationParams) -> None:
     """Write ``p`` as TOML atomically."""
     write_text(path, format_params(p))
+
+
+_LIVE_KEYS = {"sensor_devices"}
+# the STRING devices of CONTRACTS §7 (needlenav.live.protocol; io sits below live)
+_RESERVED_DEVICES = {"Encoders", "EndOfLog"}
+
+
+def parse_live_settings(doc: dict, n_segments: int, source: str = "<memory>") -> list[str] | None:
+    """The ``[live] sensor_devices`` of a parsed PARAMS.toml (None when absent).
+
+    Bad input: ``[live]`` not a table, an unknown key in it, a value that is not a list of
+    ``n_segments`` distinct strings of 1-20 bytes (the OpenIGTLink device-name field), a
+    reserved name (``Encoders``, ``EndOfLog``)."""
+    live = _table(doc, "live", _LIVE_KEYS, source, required=False)
+    if "sensor_devices" not in live:
+        return None
+    names = live["sensor_devices"]
+    where = f"{source}: [live] sensor_devices"
+    if not isinstance(names, list) or not all(isinstance(s, str) for s in names):
+        raise BadInputError(f"{where}: must be a list of {n_segments} device names (strings), got {names!r}")
+    if len(names) != n_segments:
+        raise BadInputError(f"{where}: must name {n_segments} devices (one per segment), got {len(names)}")
+    for s in names:
+        if not s.strip() or len(s.encode("utf-8")) > 20:
+            raise BadInputError(f"{where}: device name {s!r} must be 1 to 20 bytes (OpenIGTLink)")
+        if s in _RESERVED_DEVICES:
+            raise BadInputError(f"{where}: {s!r} is reserved for the STRING messages")
+    if len(set(names)) != len(names):
+        raise BadInputError(f"{where}: device names must be distinct, got {names}")
+    return list(names)
+
+
+def read_live_settings(path: str | os.PathLike, n_segments: int) -> list[str] | None:
+    """``[live] sensor_devices`` of ``PARAMS.toml`` (call after :func:`read_params`, which
+    reports a missing or invalid file first)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise BadInputError(f"{path}: cannot read: {' '.join(str(exc).split())}") from None
+    return parse_live_settings(doc, n_segments, str(path))
