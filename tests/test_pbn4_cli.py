@@ -114,7 +114,7 @@ def test_four_segment_bench_section_writes_its_table_and_resumes(tmp_path, monke
     out = tmp_path / "pbn4"
     assert "Four-segment PBN" in md and "0.57" in md
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert [r["method"] for r in rows] == ["ekf", "ekf-thesis", "geometric"]
+    assert [r["method"] for r in rows] == ["ekf", "ekf-fixed-k", "ekf-thesis", "geometric"]
     assert _header(out / "results.csv")[:11] == ["method", "case", "sigma_mm", "repetition", "e_t_median_mm",
                                                  "e_t_p95_mm", "roll_median_deg", "roll_p95_deg",
                                                  "orientation_median_deg", "convergence_mm", "steps_per_s"]

@@ -18,6 +18,7 @@ record of the rows so far, then ends with one line and exit 1.
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -66,6 +67,9 @@ def _say(text: str) -> None:
 
 
 def run(args) -> int:
+    # Ctrl-C (SIGINT) is how a live session ends: make it raise KeyboardInterrupt even where the
+    # process started with SIGINT ignored (a background job of a non-interactive shell, nohup)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if bool(args.connect) == bool(args.serve_log):
         raise BadInputError("give either --connect HOST:PORT (track) or --serve-log LOG.csv (replay), not "
                             + ("both" if args.connect else "neither"))
