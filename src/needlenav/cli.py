@@ -17,13 +17,13 @@ import re
 import sys
 
 from . import __version__
-from .commands import bench, estimate, plan, report, scene, simulate, track
+from .commands import bench, estimate, loop, plan, report, scene, simulate, track
 from .errors import BadInputError, NeedlenavError
 
 EXIT_BAD_INPUT = 2
 
 #: the subcommands, in ``--help`` order
-COMMANDS = (scene, plan, simulate, estimate, track, report, bench)
+COMMANDS = (scene, plan, simulate, estimate, track, loop, report, bench)
 
 # A token such as "-38.5,21,57" is a value, not an option: argparse only knows plain
 # negative numbers, so coordinate lists beginning with '-' would be rejected.

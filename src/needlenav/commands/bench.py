@@ -4,6 +4,7 @@
                                [--workers N] [--max-entries N] [--ompl-budget S]
     needlenav bench estimation --out DIR [--quick]
     needlenav bench replan     --out DIR [--quick]
+    needlenav bench loop       --out DIR [--quick] [--backend serial|process|dask] [--scheduler ADDRESS]
 
 Each write DIR/results.csv, DIR/summary.json, DIR/report.md and figures; a run restarted on
 the same DIR resumes. The benchmarks live in ``needlenav.bench.planning``
@@ -62,6 +63,20 @@ def register(subparsers) -> None:
     rp.add_argument("--quick", action="store_true", help="3 queries x 2 depths x 1 pose, Vana at 0.5 s")
     rp.set_defaults(func=_replan)
 
+    lp = sub.add_parser("loop", help="the closed loop: strategies x mismatch presets x demo paths x seeds",
+                        epilog="example:\n  needlenav bench loop --out bench_loop --quick",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    lp.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun on it resumes)")
+    lp.add_argument("--quick", action="store_true",
+                    help="2 queries (L1, L3) x tilts 0 and 12 deg x 1 seed (default: 10 queries x 2 tilts x 3 seeds)")
+    lp.add_argument("--backend", choices=("serial", "process", "dask"), default="process",
+                    help="where jobs run (default: process)")
+    lp.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="Dask scheduler address (with --backend dask; default: a LocalCluster)")
+    lp.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="worker processes for process/dask LocalCluster (default: min(2, cores))")
+    lp.set_defaults(func=_loop)
+
     p.set_defaults(func=lambda args: _missing(p))
 
 
@@ -94,6 +109,23 @@ def _planning(args) -> int:
         print(f"{method:24s} FR {100 * fr:5.1f} %  l_hat {_fmt(med['normalized_length_pct'])} %  "
               f"d_min {_fmt(med['d_min_mm'])} mm  d_mean {_fmt(med['d_mean_mm'])} mm  "
               f"k_max {_fmt(med['k_max_per_mm'])}  F_cost {_fmt(med['cost'])}" if fr is not None else method)
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _loop(args) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise BadInputError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None and args.backend != "dask":
+        raise BadInputError("--scheduler is only used with --backend dask")
+    from ..bench.loop import run_loop_bench
+
+    summary = run_loop_bench(args.out, quick=args.quick, backend=args.backend, scheduler=args.scheduler,
+                             progress=progress, workers=args.workers)
+    for strat, by in summary.items():
+        cells = "  ".join(f"{m} {_fmt(v['target_error_mm']['median'])}/{_fmt(v['target_error_mm']['p95'])} mm "
+                          f"coll {_fmt(v['collision_rate'])}" for m, v in by.items())
+        print(f"{strat:20s} {cells}")
     print(f"report: {args.out}/report.md")
     return 0
 

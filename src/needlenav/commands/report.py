@@ -1,5 +1,7 @@
 """``needlenav report DIR_OR_FILE``: an HTML report written as ``report.html`` beside it.
 
+- a folder written by ``needlenav loop`` (``summary.json`` with a strategy beside
+  ``commands.csv``): the closed-loop report (:mod:`needlenav.report.loop_report`);
 - a folder with ``plan.json`` (or ``plan.json`` itself): the planning report, written to
   that folder;
 - an estimate ``EST.csv`` (any name; recognised by its columns, CONTRACTS §4): the
@@ -38,8 +40,12 @@ def register(subparsers) -> None:
 
 
 def classify(target: str | Path) -> tuple[str, Path, Path]:
-    """(kind, input, output): kind is "planning" or "estimation"; BadInputError otherwise."""
+    """(kind, input, output): kind is "loop", "planning" or "estimation"; BadInputError otherwise."""
     path = Path(target)
+    from ..loop.outputs import is_loop_folder
+
+    if is_loop_folder(path):
+        return "loop", path, path / REPORT_NAME
     if path.is_dir():
         plan = path / "plan.json"
         if not plan.is_file():
@@ -61,7 +67,11 @@ def classify(target: str | Path) -> tuple[str, Path, Path]:
 
 def run(args) -> int:
     kind, source, out = classify(args.target)
-    if kind == "planning":
+    if kind == "loop":
+        from ..report.loop_report import loop_report_html
+
+        page = loop_report_html(source)
+    elif kind == "planning":
         from ..report.planning_report import planning_report_html
 
         page = planning_report_html(source)
