@@ -237,6 +237,7 @@ class KSVPlanner:
         return out
 
     offers_chord = True  # the straight chord as a candidate of its own (module docstring)
+    offers_pose_fallback = True  # plan from the entry pose when every attempt fails (module docstring)
     n_ksv_attempts = 2  # the KSV with and without margin: the attempts the chord competes with
 
     def plan(self, problem: PlanningProblem, rng) -> PathResult:
@@ -266,8 +267,6 @@ class KSVPlanner:
                 return self._finish(result, reasons, timing, t0, c0)
             reasons.append(f"pose fallback: {why}")
         raise NoFeasiblePathError("; ".join(reasons))
-
-    offers_pose_fallback = True
 
     def _pose_fallback(self, problem: PlanningProblem, rng) -> tuple[PathResult | None, str]:
         """Plan from the entry point with headings in the reachable cone (module docstring)."""
