@@ -198,3 +198,49 @@ def test_no_scene_is_bad_input(plan_dir, tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["loop", "--plan", str(plan_dir), "--out", str(out)]) == 2
     assert "--scene" in capsys.readouterr().err and not out.exists()
+
+
+def test_em_faults_in_the_loop_are_in_the_log_and_still_reproduce(plan_dir, scene_files, tmp_path):
+    out = tmp_path / "faults"
+    assert main(["loop", "--plan", str(plan_dir), "--obstacles", str(scene_files / "labels.nii.gz"),
+                 "--strategy", "feedback", "--seed", "3", "--dropouts", "0.1", "--outliers", "0.05",
+                 "--out", str(out)]) == 0
+    log = read_insertion_log(out / "log.csv", 4)
+    assert log.valid[0].all() and 0.03 < 1 - log.valid.mean() < 0.2  # dropouts recorded as empty cells
+    params = read_params(out / "params.toml")
+    assert params.simulation["faults"]["dropout_fraction"] == 0.1
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--params", str(out / "params.toml"), "--log", str(out / "log.csv"),
+                 "--out", str(est)]) == 0
+    assert est.read_text() == (out / "est.csv").read_text()
+    cmds = replay(log, read_plan_json(plan_dir / "plan.json"), params, get_strategy("feedback"), 10.0, 3)
+    rec = read_numeric_csv(out / "commands.csv")
+    assert np.allclose(np.array([c.lengths for c in cmds]), np.stack([rec[f"l{i}"] for i in range(1, 5)], axis=1),
+                       rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("extra", [["--dropouts", "1.0"], ["--outliers", "-0.1"], ["--dropouts", "x"]])
+def test_bad_fault_fractions_are_bad_input(extra, plan_dir, scene_files, tmp_path, capsys):
+    out = tmp_path / "bad"
+    code = main(["loop", "--plan", str(plan_dir), "--obstacles", str(scene_files / "labels.nii.gz"),
+                 "--out", str(out)] + extra)
+    err = capsys.readouterr().err
+    assert code == 2 and ("--dropouts" in err or "--outliers" in err) and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_fault_stream_rates_and_first_row():
+    from needlenav.estimation.faults import FaultStream
+
+    rng = np.random.default_rng(0)
+    fs = FaultStream(dropout_fraction=0.2, outlier_fraction=0.1, dropout_span=5, outlier_mm=5.0)
+    clean = np.zeros((4, 3))
+    rows = np.array([fs.apply(clean, rng) for _ in range(20000)])
+    assert np.isfinite(rows[0]).all()
+    missing = np.isnan(rows).any(axis=2)
+    assert abs(missing.mean() - 0.2) < 0.02
+    moved = ~missing & (np.linalg.norm(np.nan_to_num(rows), axis=2) > 0)
+    assert abs(moved.sum() / (~missing).sum() - 0.1) < 0.01
+    assert np.allclose(np.linalg.norm(rows[moved], axis=1), 5.0)
+    quiet = FaultStream()
+    assert not quiet.active and np.array_equal(quiet.apply(np.ones((4, 3)), rng), np.ones((4, 3)))

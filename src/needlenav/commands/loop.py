@@ -51,6 +51,10 @@ def register(subparsers) -> None:
     p.add_argument("--sigma", default="0.14", metavar="MM", help="EM sensor noise, [0, 2] mm (default 0.14)")
     p.add_argument("--rate", default="10", metavar="HZ", help="sample rate, [1, 200] Hz (default 10)")
     p.add_argument("--seed", default="0", metavar="N", help="random seed (default 0)")
+    p.add_argument("--dropouts", default="0", metavar="FRACTION",
+                   help="share of EM samples missing, in stretches of 10 rows, [0, 1) (default 0)")
+    p.add_argument("--outliers", default="0", metavar="FRACTION",
+                   help="share of EM samples displaced by 5 mm, [0, 1) (default 0)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 
@@ -82,6 +86,13 @@ def run(args) -> int:
     rate = parse_number(args.rate, "--rate")
     check_settings(sigma, rate)
     seed = parse_integer(args.seed, "--seed", minimum=0)
+    from ..estimation.faults import FaultStream
+
+    try:
+        faults = FaultStream(dropout_fraction=parse_number(args.dropouts, "--dropouts"),
+                             outlier_fraction=parse_number(args.outliers, "--outliers"))
+    except BadInputError as exc:
+        raise BadInputError(f"--dropouts/--outliers: {exc}") from None
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInputError(f"--out {out}: exists and is not a folder")
@@ -106,7 +117,8 @@ def run(args) -> int:
             bar.refresh()
 
     try:
-        result = run_insertion(plan, scene, args.strategy, args.mismatch, sigma, rate, seed, on_row=on_row)
+        result = run_insertion(plan, scene, args.strategy, args.mismatch, sigma, rate, seed, faults=faults,
+                               on_row=on_row)
     finally:
         bar.close()
     plan_ref = {"plan_json": str(plan_path.resolve()), "scene": {"source": plan.scene["source"],

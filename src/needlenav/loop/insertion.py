@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from ..estimation.data import InsertionLog, PoseTrack
+from ..estimation.faults import FaultStream
 from ..estimation.metrics import position_error, roll_error_deg
 from ..estimation.mismatch import Mismatch, draw
 from ..estimation.online import track_of
@@ -129,10 +130,12 @@ class LoopResult:
 
 def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nominal", sigma_mm: float = 0.14,
                   rate_hz: float = 10.0, seed: int = 0, *, gains: Gains = Gains(),
-                  replan: ReplanSettings = ReplanSettings(), on_row=None) -> LoopResult:
+                  replan: ReplanSettings = ReplanSettings(), faults: FaultStream | None = None,
+                  on_row=None) -> LoopResult:
     """Run one insertion of ``plan``'s best path (module docstring); a :class:`LoopResult`.
 
     ``scene``: the plan's scene (replanning, and the clearance of the true track);
+    ``faults``: EM dropouts and outliers on the sensor rows (:class:`FaultStream`; None: none);
     ``on_row(depth_mm, target_depth_mm)``: progress callback.
     """
     from ..estimation.needles.pbn4.truth import TrueNeedle
@@ -143,7 +146,7 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
         raise BadInputError("the plan has no candidate")
     check_plan_needle(plan)
     ss = np.random.SeedSequence(int(seed))
-    s_mis, s_noise, s_slip = ss.spawn(3)
+    s_mis, s_noise, s_slip, s_faults = ss.spawn(4)  # the first three as before: faults change nothing else
     mis = draw(mismatch, np.random.default_rng(s_mis))
     path = path_of(plan)
     A = insertion_frame_for(path.points[0], path.tangents[0])
@@ -151,6 +154,10 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
     simulation = {"strategy": strat.name, "mismatch_preset": mismatch, "mismatch": mis.to_dict(),
                   "k_true": mis.true_k(LOOP_NEEDLE.k), "sigma_mm": float(sigma_mm), "rate_hz": float(rate_hz),
                   "seed": int(seed), "v1_mm_s": 1.0, "max_offset_mm": MAX_OFFSET_MM}
+    faults = faults or FaultStream()
+    if faults.active:
+        simulation["faults"] = faults.to_dict()
+    fault_rng = np.random.default_rng(s_faults)
     params = loop_params(M, sigma_mm, simulation)
     schedule = open_loop_schedule(path, A, rate_hz, gains) if not strat.feedback else None
     nav = Navigator(path, params, NavSettings(strat, rate_hz, int(seed), gains, replan), scene=scene,
@@ -163,7 +170,7 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
     j = 0
     while True:
         t = quantise(j / rate_hz)[()]
-        sensors = quantise(truth.sense(float(sigma_mm), noise))
+        sensors = quantise(faults.apply(truth.sense(float(sigma_mm), noise), fault_rng))  # as log.csv stores it
         L = quantise(truth.lengths)
         ns: NavStep = nav.step(float(t), L, sensors)
         pos, rot, roll = truth.tips()
@@ -191,7 +198,8 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
 
     T = len(rows_t)
     tt = np.array(rows_t)
-    log = InsertionLog(t=tt, lengths=np.array(rows_L), sensors=np.array(rows_S), valid=np.ones((T, 4), bool),
+    S = np.array(rows_S)
+    log = InsertionLog(t=tt, lengths=np.array(rows_L), sensors=S, valid=np.isfinite(S).all(axis=2),
                        source="closed loop")
     truth_track = PoseTrack(t=tt, position=np.array([r[0] for r in truth_rows]),
                             quaternion=rotation_to_quaternion(np.array([r[1] for r in truth_rows])),
