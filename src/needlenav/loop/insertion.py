@@ -196,7 +196,6 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
     replans = list(nav.events)
     from ..geometry.rotations import rotation_to_quaternion
 
-    T = len(rows_t)
     tt = np.array(rows_t)
     S = np.array(rows_S)
     log = InsertionLog(t=tt, lengths=np.array(rows_L), sensors=S, valid=np.isfinite(S).all(axis=2),
