@@ -21,3 +21,15 @@ def ball_scene(n=40, balls=((20, 20, 20, 4),), brain=False):
 
 def problem(scene, entry, target, kmax=0.014, diameter=2.5):
     return PlanningProblem(scene, np.asarray(entry, float), np.asarray(target, float), NeedleSpec(kmax, diameter))
+
+
+def box_scene(n=48, obstacle=None):
+    """n^3 voxels of 1 mm centred on the origin; ``obstacle(world ndarray(M,3)) -> bool``."""
+    affine = np.diag([1.0, 1.0, 1.0, 1.0])
+    affine[:3, 3] = -(n - 1) / 2.0
+    world = np.indices((n, n, n)).reshape(3, -1).T + affine[:3, 3]
+    occ = np.zeros(len(world), dtype=np.int16)
+    occ[world[:, 0] > (n - 1) / 2.0 - 0.5] = 2  # a far wall so the obstacle set is never empty
+    if obstacle is not None:
+        occ[obstacle(world)] = 1
+    return Scene.from_volumes(Volume(occ.reshape(n, n, n), affine))

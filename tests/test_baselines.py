@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from _planning_scenes import box_scene
 
 from needlenav.errors import BadInputError, NoFeasiblePathError
 from needlenav.geometry.cardinal_spline import CardinalSpline
@@ -12,19 +13,6 @@ from needlenav.planning.registry import get_planner
 from needlenav.planning.rrt_star import TreeEvent
 from needlenav.planning.validity import FreeSpace
 from needlenav.planning.verify import verify_path
-from needlenav.scene import Scene, Volume
-
-
-def box_scene(n=48, obstacle=None):
-    """n^3 voxels of 1 mm centred on the origin; ``obstacle(world ndarray(M,3)) -> bool``."""
-    affine = np.diag([1.0, 1.0, 1.0, 1.0])
-    affine[:3, 3] = -(n - 1) / 2.0
-    world = np.indices((n, n, n)).reshape(3, -1).T + affine[:3, 3]
-    occ = np.zeros(len(world), dtype=np.int16)
-    occ[world[:, 0] > (n - 1) / 2.0 - 0.5] = 2  # a far wall so the obstacle set is never empty
-    if obstacle is not None:
-        occ[obstacle(world)] = 1
-    return Scene.from_volumes(Volume(occ.reshape(n, n, n), affine))
 
 
 def problem(scene, entry=(-20.0, 0.3, 0.2), target=(18.0, 0.0, 0.0)):

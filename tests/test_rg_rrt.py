@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from _planning_scenes import box_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -18,22 +19,9 @@ from needlenav.planning.reachability import reachable_cone_half_angle, sample_co
 from needlenav.planning.registry import get_planner
 from needlenav.planning.validity import FreeSpace
 from needlenav.planning.verify import verify_path
-from needlenav.scene import Scene, Volume
 
 ENTRY = (-20.0, 0.0, 0.0)
 TARGET = (18.0, 0.0, 0.0)
-
-
-def box_scene(n=48, obstacle=None):
-    """n^3 voxels of 1 mm centred on the origin; ``obstacle(world ndarray(M,3)) -> bool``."""
-    affine = np.diag([1.0, 1.0, 1.0, 1.0])
-    affine[:3, 3] = -(n - 1) / 2.0
-    world = np.indices((n, n, n)).reshape(3, -1).T + affine[:3, 3]
-    occ = np.zeros(len(world), dtype=np.int16)
-    occ[world[:, 0] > (n - 1) / 2.0 - 0.5] = 2  # a far wall so the obstacle set is never empty
-    if obstacle is not None:
-        occ[obstacle(world)] = 1
-    return Scene.from_volumes(Volume(occ.reshape(n, n, n), affine))
 
 
 def problem(scene, entry=ENTRY, target=TARGET, kmax=0.014):

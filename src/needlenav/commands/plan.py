@@ -68,9 +68,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..io.atomic import staged_directory
-    from ..io.markups import write_best_path, write_candidates, write_entry_target
-    from ..io.plan_json import write_plan_json
     from ..planning.pipeline import plan_entry_area
     from ..planning.problem import NeedleSpec, check_needle_value
     from ..planning.registry import get_planner
@@ -119,13 +116,7 @@ def run(args) -> int:
                                planner=args.planner, seed=seed, workers=workers, on_progress=on_progress)
     finally:
         bar.close()
-    with staged_directory(out) as stage:
-        write_plan_json(stage / "plan.json", plan)
-        write_best_path(stage / "best_path.mrk.json", plan)
-        write_entry_target(stage / "entry_target.mrk.json", plan)
-        write_candidates(stage / "candidates.mrk.json", plan)
-    print(format_table(plan))
-    return 0 if plan.feasible else EXIT_NO_PATH
+    return _write_plan(out, plan)
 
 
 def _scene_options(args):
@@ -145,9 +136,6 @@ def run_pose(args) -> int:
     """``plan --tip --heading``: plan from a pose (CONTRACTS §3 "Planning from a pose")."""
     import numpy as np
 
-    from ..io.atomic import staged_directory
-    from ..io.markups import write_best_path, write_candidates, write_entry_target
-    from ..io.plan_json import write_plan_json
     from ..planning.from_pose import check_pose_query, plan_from_pose, tip_problem, warm_up
     from ..planning.problem import NeedleSpec, check_needle_value
     from ..planning.registry import get_planner
@@ -190,6 +178,15 @@ def run_pose(args) -> int:
         raise BadInputError(f"--tip: {why}")
     warm_up(scene, needle)  # once per process, like loading the scene: outside timing_s.total
     plan = plan_from_pose(scene, tip, heading, target, needle, budget_s=budget_s, planner=args.planner, seed=seed)
+    return _write_plan(out, plan)
+
+
+def _write_plan(out, plan) -> int:
+    """plan.json and the Slicer markups into ``out`` (all or nothing), the table on stdout; the exit code."""
+    from ..io.atomic import staged_directory
+    from ..io.markups import write_best_path, write_candidates, write_entry_target
+    from ..io.plan_json import write_plan_json
+
     with staged_directory(out) as stage:
         write_plan_json(stage / "plan.json", plan)
         write_best_path(stage / "best_path.mrk.json", plan)
