@@ -47,9 +47,10 @@ def test_plan_writes_the_contract_files_and_exits_0(files, tmp_path, capsys):
     cand = obj["candidates"][0]
     assert set(cand["metrics"]) == {"length_mm", "normalized_length_pct", "d_min_mm", "d_mean_mm",
                                     "k_max_per_mm", "cost"}
-    assert cand["curve"]["type"] == "nurbs" and cand["curve"]["degree"] == 3
+    curve = cand["curve"]  # the free chord here: a degree-1 NURBS (a KSV path would be cubic)
+    assert curve["type"] == "nurbs" and curve["degree"] in (1, 3)
     assert cand["points"][-1] == [36.0, 21.0, 15.0]
-    assert len(cand["curve"]["knots"]) == len(cand["curve"]["weights"]) + 4
+    assert len(curve["knots"]) == len(curve["weights"]) + curve["degree"] + 1
     plan = read_plan_json(out / "plan.json")
     assert np.allclose(plan.candidates[0].points, cand["points"])
     # Slicer markups in LPS

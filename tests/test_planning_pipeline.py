@@ -98,7 +98,9 @@ def test_metrics_of_a_straight_path():
 def test_distance_beyond_sqrt8_r_is_planned_with_the_fallback():
     from needlenav.planning.problem import NeedleSpec
 
-    plan = plan_entry_area(SCENE, ENTRY, TARGET, NeedleSpec(kmax_per_mm=1.0), entry_radius_mm=0, seed=0)
+    # the chord passes through the ball (a free chord would be returned at once)
+    plan = plan_entry_area(SCENE, (0.0, 20.0, 19.0), (36.0, 20.0, 21.0), NeedleSpec(kmax_per_mm=1.0),
+                           entry_radius_mm=0, seed=0)
     assert plan.feasible
     assert "sqrt(8)" in plan.candidates[0].info["attempt"]
     assert any("sqrt(8)" in n for n in plan.notes)

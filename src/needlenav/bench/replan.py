@@ -161,10 +161,11 @@ def summarise(rows: list[dict], methods) -> dict:
 
 def run_replan_bench(out_dir, quick: bool = False, progress=None, scene=None, queries=None, **overrides) -> dict:
     """Run the replanning benchmark into ``out_dir``; returns the summary (see the module docstring)."""
-    from ..planning.from_pose import solve_pose, warm_up
+    from ..planning.from_pose import solve_pose
     from ..planning.pipeline import plan_entry_area
     from ..planning.problem import NeedleSpec
     from ..planning.registry import missing_dependency
+    from ..planning.warm import warm_up
 
     config = ReplanConfig.make(quick, **overrides)
     out = Path(out_dir)

@@ -136,9 +136,10 @@ def run_pose(args) -> int:
     """``plan --tip --heading``: plan from a pose (CONTRACTS §3 "Planning from a pose")."""
     import numpy as np
 
-    from ..planning.from_pose import check_pose_query, plan_from_pose, tip_problem, warm_up
+    from ..planning.from_pose import check_pose_query, plan_from_pose, tip_problem
     from ..planning.problem import NeedleSpec, check_needle_value
     from ..planning.registry import get_planner
+    from ..planning.warm import warm_up
 
     if args.tip is None:
         raise BadInputError("--heading and --budget-ms go with --tip X,Y,Z (planning from a pose)")

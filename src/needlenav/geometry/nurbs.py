@@ -29,7 +29,7 @@ Algorithms:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -143,6 +143,9 @@ class NurbsCurve:
     control_points: np.ndarray
     weights: np.ndarray
     knots: np.ndarray
+    # curvature_along's results per spacing: a curve is not changed once made (verification
+    # and the metrics of one path both ask for its curvature every 0.1 mm)
+    _memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def clamped(cls, control_points, weights=None, degree: int = 3) -> "NurbsCurve":
@@ -164,6 +167,16 @@ class NurbsCurve:
         """ndarray(S): true curvature at u (mm^-1)."""
         d = self.derivatives(u)
         return curvature(d[1], d[2])
+
+    def curvature_along(self, spacing_mm: float) -> np.ndarray:
+        """ndarray(S): true curvature at the parameters ``spacing_mm`` apart along the curve
+        (:meth:`arc_length_parameters`); computed once per spacing (read-only)."""
+        key = ("curvature", float(spacing_mm))
+        if key not in self._memo:
+            kappa = self.curvature(self.arc_length_parameters(spacing_mm))
+            kappa.setflags(write=False)
+            self._memo[key] = kappa
+        return self._memo[key]
 
     def length(self, samples: int = 2001) -> float:
         """Arc length (mm), trapezoidal rule over ``samples`` uniform u."""

@@ -7,7 +7,8 @@ curvature only for curvature-bounded planners) and measures it
 with the verifier's reason, never a result.
 
 Timing is the caller's: ``timing_s["total"]`` is the wall time of ``planner.plan`` measured
-here, for a success and for a failure alike; a successful planner's own stage times
+here, for a success and for a failure alike (``cpu_total``: its CPU seconds, unless the
+planner reports its own); a successful planner's own stage times
 (``raw_paths``, ``optimisation``, ...) are kept beside it. A planner that fails reports no
 stage times.
 
@@ -52,13 +53,15 @@ def evaluate(problem: PlanningProblem, planner, rng: np.random.Generator,
     """Plan ``problem`` with ``planner`` (a :class:`~.problem.Planner`), verify and measure the path."""
     if np.linalg.norm(problem.entry - problem.target) < 1e-6:
         return Evaluation(False, "entry point coincides with the target", timing_s={"total": 0.0})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         result = planner.plan(problem, rng)
     except NoFeasiblePathError as exc:
-        return Evaluation(False, str(exc), timing_s={"total": time.perf_counter() - t0})
+        return Evaluation(False, str(exc), timing_s={"total": time.perf_counter() - t0,
+                                                     "cpu_total": time.process_time() - c0})
     timing = {k: float(v) for k, v in result.timing_s.items() if v is not None}
     timing["total"] = time.perf_counter() - t0
+    timing.setdefault("cpu_total", time.process_time() - c0)
     check = verify_path(problem, result.points, result.curve, check_curvature=planner.curvature_bounded)
     if not check.ok:
         return Evaluation(False, check.reason, failed_verification=True, timing_s=timing)

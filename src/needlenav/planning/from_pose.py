@@ -119,33 +119,6 @@ def tip_problem(scene, tip: np.ndarray, needle: NeedleSpec) -> str | None:
     return None
 
 
-def warm_up(scene, needle: NeedleSpec | None = None) -> None:
-    """Build what the first plan of a process would otherwise pay for, outside its clock.
-
-    The exact-clearance structure of the scene (``Scene.surface_clearance`` builds it on
-    first use) and the compiled kernels (numba, ``cache=True``: loaded, or compiled once,
-    on the first call) of the free test and of the EOP. A cold call costs ~0.5-2 s, which
-    no budget can interrupt; an intra-operative caller warms up once, when the scene is
-    loaded (the command line does, so its ``total`` excludes it like the scene's loading).
-    """
-    from .eop import EOPParams, Evaluator, control_polygon
-    from .validity import FreeSpace
-
-    needle = needle or NeedleSpec()
-    lo, hi = scene.workspace_box
-    c = (np.asarray(lo) + np.asarray(hi)) / 2.0
-    scene.surface_clearance(c[None], needle.radius_mm)
-    problem = PlanningProblem(scene, c, c + 1.0, needle)
-    for margin in (0.0, 1.0):
-        free = FreeSpace(problem, margin, 0.2)
-        free.points_free(np.array([[c, c + 0.5]]))
-        free.points_free(c[None], np.zeros(1))
-        free.edges_free(c[None], (c + 1.0)[None], 0.5)
-        free.point_free(*c)
-    ev = Evaluator(problem, control_polygon(np.stack([c, c + 1.0])), EOPParams(), FreeSpace(problem, 0.5, 0.2))
-    ev.evaluate(np.ones((1, ev.n)))
-
-
 @dataclass(frozen=True, eq=False)
 class PoseResult:
     """A pose plan and what plan.json does not keep: ``info`` holds ``failure_kind``

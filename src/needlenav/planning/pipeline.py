@@ -24,8 +24,10 @@ Steps (thesis Fig. 3.1):
    failures kept with their reasons.
 
 Entry points run as jobs of :func:`needlenav.jobs.runner.run_jobs` (``serial`` for one
-worker, else ``process`` with forked workers that inherit the scene and build the planner
-once each in the runner's initializer). A worker process that dies (a crash in compiled code, the
+worker, else ``process`` with forked workers that inherit the scene — warmed up first,
+:func:`.warm.warm_up`, so that no worker loads the compiled kernels or builds the
+exact-clearance index again — and build the planner once each in the runner's
+initializer). A worker process that dies (a crash in compiled code, the
 out-of-memory killer, a signal) breaks the pool; the plan is then abandoned with a
 :class:`WorkerDiedError` that names the entry point that worker was planning (the
 runner tells the dead worker from the others by its exit code; when that cannot be
@@ -48,6 +50,7 @@ from .metrics import CostWeights
 from .plan import Candidate, Failure, Plan
 from .problem import NeedleSpec, PlanningProblem
 from .registry import get_planner
+from .warm import warm_up
 
 _WORKER: dict = {}  # what every job of a plan shares: set once per worker by _init_worker
 
@@ -143,6 +146,8 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     jobs = [(i, ep, seeds[i]) for i, ep in enumerate(eps)]
     workers = min(max(1, int(workers)), len(eps))
     results: list[Evaluation | None] = [None] * len(eps)
+    if workers > 1:  # loaded once here and inherited by the forked workers, not loaded by each
+        warm_up(scene, needle)
     saved = dict(_WORKER)  # the serial backend initialises this process: restored afterwards
     try:
         # one worker: this process; else forked workers, so that the scene (clearance grid,

@@ -123,15 +123,19 @@ class PoseOutcome:
 
 
 class _DeadlineSampler:
-    """A sample stream that runs dry at the deadline (so the RRT* stops gracefully)."""
+    """A sample stream that runs dry at the deadline (so the RRT* stops gracefully); the
+    compiled RRT* gets blocks of ``block_size`` samples, so the deadline is checked every
+    64 iterations (well under a millisecond of tree work)."""
+
+    block_size = 64
 
     def __init__(self, inner, deadline):
         self.inner, self.deadline = inner, deadline
 
-    def draw(self, rng):
+    def draw_many(self, rng, count):
         if self.deadline is not None and time.perf_counter() >= self.deadline:
-            return None
-        return self.inner.draw(rng)
+            return np.zeros((0, 3))
+        return self.inner.draw_many(rng, count)
 
     def notify(self, event):
         self.inner.notify(event)

@@ -36,7 +36,8 @@ world->voxel transform (the obstacle grid's). :func:`obstacle_within` is the exa
 check of the band: it scans the obstacle voxels v with |u_i - v_i| <= r |row_i(A^-1)|
 (u = A^-1 q; Cauchy-Schwarz: every centre within r of q is in that index box, for any
 affine) and stops at the first centre with |A (u - v)| < r; :func:`certified_free` joins
-the two, and :func:`_point_free` adds d_safe. Arrays of points go through
+the two, :func:`point_free_margin` adds d_safe and :func:`edge_free_margin` walks a straight
+edge with it (the RRT*'s compiled tree, :mod:`needlenav.planning.rrt_star`). Arrays of points go through
 :meth:`FieldLookup.free_points` / ``free_points_margin``, OMPL's one state at a time
 through :meth:`FieldLookup.point_free`. The NumPy reference
 (:meth:`FreeSpace.points_free_reference`, i.e. ``Scene.is_free``) is tested against the
@@ -141,8 +142,10 @@ def certified_free(x, y, z, ins, sc, required, band, occ, inv, fwd, reach, radiu
 
 
 @numba.njit(cache=True, inline="always")
-def _point_free(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask, radius, occ, fwd, reach, band):
-    """One world point free with the d_safe of :func:`safety_margin` (its compiled twin)."""
+def point_free_margin(x, y, z, entry, target, margin, slope, grid, inv, has_mask, mask, radius, occ, fwd, reach,
+                      band):
+    """One world point free with the d_safe of :func:`safety_margin` (its compiled twin); the
+    arguments after ``slope`` are :meth:`FieldLookup.kernel_args`."""
     de = np.sqrt((x - entry[0]) ** 2 + (y - entry[1]) ** 2 + (z - entry[2]) ** 2)
     dt = np.sqrt((x - target[0]) ** 2 + (y - target[1]) ** 2 + (z - target[2]) ** 2)
     req = min(margin, slope * min(de, dt)) if margin > 0 else 0.0
@@ -164,8 +167,24 @@ def _free_points_margin(pts, entry, target, margin, slope, grid, inv, has_mask, 
                         band, out):
     """As _free_points with required = d_safe (computed in the kernel)."""
     for i in range(pts.shape[0]):
-        out[i] = _point_free(pts[i, 0], pts[i, 1], pts[i, 2], entry, target, margin, slope, grid, inv, has_mask,
-                             mask, radius, occ, fwd, reach, band)
+        out[i] = point_free_margin(pts[i, 0], pts[i, 1], pts[i, 2], entry, target, margin, slope, grid, inv,
+                                   has_mask, mask, radius, occ, fwd, reach, band)
+
+
+@numba.njit(cache=True, inline="always")
+def edge_free_margin(ax, ay, az, bx, by, bz, step, entry, target, margin, slope, grid, inv, has_mask, mask, radius,
+                     occ, fwd, reach, band):
+    """The straight edge a -> b free: its points at max(2, ceil(|b - a| / step) + 1) even
+    parameters (ends included, so no two checked points are more than ``step`` apart) all
+    pass :func:`point_free_margin`; stops at the first blocked point."""
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    count = max(2, int(np.ceil(np.sqrt(dx * dx + dy * dy + dz * dz) / step)) + 1)
+    for i in range(count):
+        t = i / (count - 1)
+        if not point_free_margin(ax + t * dx, ay + t * dy, az + t * dz, entry, target, margin, slope, grid, inv,
+                                 has_mask, mask, radius, occ, fwd, reach, band):
+            return False
+    return True
 
 
 _NO_POINT = np.zeros(3)
@@ -203,6 +222,11 @@ class FieldLookup:
     def _exact_arrays(self):
         return self.occ, self.fwd, self.reach, self.band
 
+    def kernel_args(self) -> tuple:
+        """The arrays a compiled caller passes after (entry, target, margin, slope) to
+        :func:`point_free_margin` / :func:`edge_free_margin`."""
+        return (self.grid, self.inv, self.has_mask, self.mask, self.radius) + self._exact_arrays()
+
     def free_points(self, points: np.ndarray, required: np.ndarray) -> np.ndarray:
         """bool ndarray(...): inside the workspace and surface clearance >= required."""
         pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
@@ -226,8 +250,8 @@ class FieldLookup:
         """One point (a Python bool, for OMPL's validity callback); d_safe as in free_points_margin."""
         e = _NO_POINT if entry is None else np.asarray(entry, dtype=np.float64)
         t = _NO_POINT if target is None else np.asarray(target, dtype=np.float64)
-        return bool(_point_free(float(x), float(y), float(z), e, t, float(margin), float(slope), self.grid,
-                                self.inv, self.has_mask, self.mask, self.radius, *self._exact_arrays()))
+        return bool(point_free_margin(float(x), float(y), float(z), e, t, float(margin), float(slope),
+                                      *self.kernel_args()))
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,6 +289,13 @@ class FreeSpace:
         """The same test in NumPy/SciPy (``Scene.is_free``): the reference of the compiled one."""
         need = self.required(points) if required is None else required
         return self.problem.scene.is_free(points, self.problem.needle.radius_mm, need)
+
+    def kernel_args(self) -> tuple:
+        """(entry, target, margin, slope, *FieldLookup.kernel_args()): what a compiled caller
+        passes to :func:`point_free_margin` / :func:`edge_free_margin` for this test."""
+        p = self.problem
+        return (np.asarray(p.entry, dtype=np.float64), np.asarray(p.target, dtype=np.float64), float(self.margin_mm),
+                float(self.slope)) + self.lookup.kernel_args()
 
     def point_free(self, x: float, y: float, z: float) -> bool:
         """One point, as a Python bool (OMPL's state validity callback)."""

@@ -43,8 +43,9 @@ class Verification:
 def path_curvature(points: np.ndarray, curve=None, step_mm: float = VERIFY_STEP_MM) -> np.ndarray:
     """Curvature along a path: the curve's true curvature every ``step_mm``, else Menger on the points."""
     if curve is not None:
-        u = curve.arc_length_parameters(step_mm)
-        return curve.curvature(u)
+        if hasattr(curve, "curvature_along"):
+            return curve.curvature_along(step_mm)
+        return curve.curvature(curve.arc_length_parameters(step_mm))
     points = np.asarray(points, dtype=float)
     if len(points) < 3:
         return np.zeros(1)
