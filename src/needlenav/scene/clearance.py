@@ -169,6 +169,64 @@ def interpolation_overestimate(linear: np.ndarray) -> float:
     return _overestimate(tuple(gram.ravel()))
 
 
+def distance_transform(mask: np.ndarray, sampling, dtype=np.float64, slab: int = 16) -> np.ndarray:
+    """``scipy.ndimage.distance_transform_edt(mask, sampling=sampling)`` cast to ``dtype``, leaner.
+
+    scipy computes the feature transform in C, then the distances in numpy on whole-grid
+    temporaries (``np.indices``, a 3 x N float64 array: ~0.4 s and ~300 MB for the
+    template's grid). Here the feature transform is scipy's and the distances are made
+    per slab of ``slab`` slices along axis 0 with scipy's own float64 operations in its
+    order — (ft_d - index_d) as float64, times s_d, squared, summed over d = 0, 1, 2 in
+    turn, sqrt — so the values are bit-identical (tests/test_scene_build_speed.py compares
+    them, anisotropic sampling included), only the temporaries are slab-sized.
+    """
+    mask = np.asarray(mask)
+    sampling = np.asarray(1.0 if sampling is None else sampling, dtype=np.float64).reshape(-1)
+    if sampling.size == 1:
+        sampling = np.repeat(sampling, mask.ndim)
+    if mask.ndim != 3 or mask.size == 0:
+        return ndimage.distance_transform_edt(mask, sampling=sampling).astype(dtype)
+    ft = ndimage.distance_transform_edt(mask, sampling=sampling, return_distances=False, return_indices=True)
+    out = np.empty(mask.shape, dtype=dtype)
+    n0, n1, n2 = mask.shape
+    idx1 = np.arange(n1, dtype=np.int32)[None, :, None]
+    idx2 = np.arange(n2, dtype=np.int32)[None, None, :]
+    for i0 in range(0, n0, slab):
+        i1 = min(i0 + slab, n0)
+        idx0 = np.arange(i0, i1, dtype=np.int32)[:, None, None]
+        total = None
+        for d, idx in enumerate((idx0, idx1, idx2)):
+            part = (ft[d, i0:i1] - idx).astype(np.float64)
+            part *= sampling[d]
+            np.multiply(part, part, part)
+            total = part if total is None else np.add(total, part, out=total)
+        out[i0:i1] = np.sqrt(total, out=total)
+    return out
+
+
+def _inside_box(occupied: np.ndarray) -> tuple[slice, ...]:
+    """Slices of the bounding box of the (non-empty) ``occupied`` widened by one voxel, clipped."""
+    out = []
+    for d in range(occupied.ndim):
+        hit = np.flatnonzero(occupied.any(axis=tuple(a for a in range(occupied.ndim) if a != d)))
+        out.append(slice(max(int(hit[0]) - 1, 0), min(int(hit[-1]) + 2, occupied.shape[d])))
+    return tuple(out)
+
+
+def _inside_distance(occupied: np.ndarray, box: tuple[slice, ...], sampling) -> np.ndarray:
+    """float32 distance from each obstacle voxel of the box :func:`_inside_box` to the nearest
+    free voxel centre (0 on free voxels), i.e. ``distance_transform_edt(occupied)`` cropped.
+
+    Computing it on that box instead of the whole grid (the obstacles of a brain fill a
+    fraction of it) gives the same values: the box holds every obstacle voxel, and the
+    nearest free voxel of an obstacle voxel lies in it too — clamp any nearer-looking free
+    voxel outside onto the box: it stays free (the box's outer layer is free where the grid
+    does not clip it) and comes no farther. Outside the box the distance is 0 anyway. With
+    1 mm voxels the squared distances are exact integers, so the values are bit-identical.
+    """
+    return distance_transform(occupied[box], sampling, np.float32)
+
+
 @dataclass(frozen=True, eq=False)
 class ClearanceField:
     """Clearance and signed distance on the grid of ``volume`` (float32, mm)."""
@@ -183,9 +241,10 @@ class ClearanceField:
         if not occupied.any():
             raise BadInputError("the obstacle set is empty: no voxel has a non-zero label")
         sampling = obstacles.voxel_sizes
-        outside = ndimage.distance_transform_edt(~occupied, sampling=sampling).astype(np.float32)
-        inside = ndimage.distance_transform_edt(occupied, sampling=sampling).astype(np.float32)
-        signed = outside - inside
+        outside = distance_transform(~occupied, sampling, np.float32)
+        box = _inside_box(occupied)
+        signed = outside.copy()
+        signed[box] -= _inside_distance(occupied, box, sampling)
         return cls(volume=obstacles.with_data(outside), signed=signed)
 
     @property
