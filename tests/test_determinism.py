@@ -134,3 +134,28 @@ def test_estimate_is_byte_identical_for_a_seed(short_sim, tmp_path, filt):
         assert main(["estimate", "--params", str(params), "--log", str(log), "--filter", filt, "--seed", "4",
                      "--out", str(tmp_path / "c.csv")]) == 0
         assert (tmp_path / "c.csv").read_bytes() != outs[0]
+
+
+def test_a_warm_pool_plans_as_one_or_two_workers_do():
+    """Two plans on one PlanningPool (the API's warm workers) equal the same plans with 1 and 2 workers."""
+    from _planning_scenes import ball_scene
+
+    from needlenav.io.plan_json import plan_to_dict
+    from needlenav.planning.pipeline import PlanningPool, plan_entry_area
+    from needlenav.planning.problem import NeedleSpec
+
+    scene = ball_scene(40, balls=((20, 20, 20, 3),))
+    queries = [((1.0, 20.0, 20.0), (38.0, 20.0, 21.0)), ((1.0, 18.0, 19.0), (38.0, 22.0, 20.0))]  # chords blocked
+
+    def plan(entry, target, **kw):
+        p = plan_entry_area(scene, entry, target, NeedleSpec(kmax_per_mm=0.05), entry_radius_mm=3, max_entries=3,
+                            seed=4, **kw)
+        return strip_timing(plan_to_dict(p))
+
+    with PlanningPool(scene, workers=2) as pool:
+        pooled = [plan(e, t, pool=pool) for e, t in queries]
+    for (e, t), got in zip(queries, pooled):
+        assert got["candidates"], "no candidate: the comparison would be empty"
+        assert any(c["curve"]["degree"] == 3 for c in got["candidates"])  # the KSV search ran
+        assert got == plan(e, t, workers=1) == plan(e, t, workers=2)
+    assert pooled[0] != pooled[1]

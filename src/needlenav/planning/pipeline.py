@@ -59,13 +59,13 @@ class WorkerDiedError(runner.WorkerDiedError):
     """A worker process died while planning; ``entry_indices``/``entries``: what it was planning."""
 
     def __init__(self, died: runner.WorkerDiedError):
-        self.entry_indices = tuple(int(index) for index, _, _ in died.jobs)
-        self.entries = tuple(tuple(float(v) for v in entry) for _, entry, _ in died.jobs)
-        where = ", ".join(f"{i} at {_fmt(e)}" for i, e in zip(self.entry_indices, self.entries)) or "unknown"
+        self.entry_indices = tuple(int(job[0]) for job in died.jobs)
+        self.entries = tuple(tuple(float(v) for v in job[1]) for job in died.jobs)
+        where = ", ".join(f"{i} at {_fmt(e)}" for i, e in zip(self.entry_indices, self.entries))
         what = "entry point" if len(self.entries) == 1 else "one of the entry points"
-        super().__init__(died.jobs, died.indices, died.exitcode,
-                         f"a worker process died{runner.exit_text(died.exitcode)} while planning {what} {where}; "
-                         "the plan was abandoned")
+        message = (f"a worker process died{runner.exit_text(died.exitcode)} while planning {what} {where}; "
+                   "the plan was abandoned") if where else f"{died.args[0]}; the plan was abandoned"
+        super().__init__(died.jobs, died.indices, died.exitcode, message)
 
 
 def _fmt(p) -> str:
@@ -108,31 +108,69 @@ def check_query(scene, entry, target, needle: NeedleSpec, entry_radius_mm: float
     return entry, target
 
 
-def _init_worker(scene, planner_name, planner_options, needle, target, cost):
-    _WORKER.update(scene=scene, planner=get_planner(planner_name, **planner_options), needle=needle,
-                   target=target, cost=cost)
+def _init_worker(scene):
+    _WORKER.clear()
+    _WORKER.update(scene=scene, planners={})
 
 
 def _plan_one(job: tuple) -> Evaluation:
-    """Plan, verify and measure one entry point ``(index, entry, seed_seq)`` inside a worker."""
-    _, entry, seed_seq = job
+    """Plan, verify and measure one entry point ``(index, entry, seed_seq, settings)`` inside a
+    worker; ``settings`` = (planner name, planner options, needle, target, cost weights)."""
+    _, entry, seed_seq, (name, options, needle, target, cost) = job
     w = _WORKER
-    problem = PlanningProblem(w["scene"], np.asarray(entry, float), np.asarray(w["target"], float), w["needle"])
-    return evaluate(problem, w["planner"], np.random.default_rng(seed_seq), w["cost"])
+    key = (name, repr(sorted(options.items())))  # a warm pool's worker builds each planner once
+    if key not in w["planners"]:
+        w["planners"][key] = get_planner(name, **options)
+    problem = PlanningProblem(w["scene"], np.asarray(entry, float), np.asarray(target, float), needle)
+    return evaluate(problem, w["planners"][key], np.random.default_rng(seed_seq), cost)
+
+
+class PlanningPool:
+    """Warm worker processes for many plans on one scene in one process (the API, the closed loop).
+
+    ``with PlanningPool(scene, workers=2) as pool: plan_entry_area(scene, ..., pool=pool)``.
+    The workers fork once, after :func:`.warm.warm_up`, and inherit the scene and the loaded
+    kernels; each plan's settings travel with its jobs, so one pool serves any planner,
+    needle and target on that scene, and a plan on it equals the same plan with
+    ``workers=N`` or ``workers=1`` (every entry point has its own seed). A plan that is
+    interrupted or fails closes the pool (the runner terminates its workers).
+    """
+
+    def __init__(self, scene, workers: int = 2, needle: NeedleSpec | None = None):
+        warm_up(scene, needle)
+        self.scene = scene
+        self.workers = max(1, int(workers))
+        self._pool = runner.WorkerPool(self.workers, initializer=_init_worker, initargs=(scene,),
+                                       start_method="fork")
+
+    def run(self, jobs):
+        return self._pool.run(_plan_one, jobs)
+
+    def close(self) -> None:
+        self._pool.close()
+
+    def __enter__(self) -> "PlanningPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, entry_radius_mm: float = 10.0,
                     max_entries: int = 20, planner: str = "ksv", seed: int = 0, workers: int = 1,
                     planner_options: dict | None = None, cost: CostWeights = CostWeights(),
                     on_progress: Callable[[int, int], None] | None = None,
-                    entry_points_override: np.ndarray | None = None) -> Plan:
+                    entry_points_override: np.ndarray | None = None, pool: PlanningPool | None = None) -> Plan:
     """Plan every entry point of an entry area; the ranked :class:`~.plan.Plan`.
 
     ``entry``: EP0, world RAS mm; ``target``: TP; ``seed``: one integer for the whole
     plan; ``workers``: processes (1 = this process); ``on_progress(done, total)`` is
     called after each entry point; ``entry_points_override`` (ndarray(N,3)) skips the
-    entry-area step (benchmarks).
+    entry-area step (benchmarks); ``pool``: a :class:`PlanningPool` on this scene whose
+    warm workers plan the entry points (``workers`` is then ignored).
     """
+    if pool is not None and pool.scene is not scene:
+        raise ValueError("the planning pool was started on another scene")
     t_start = time.perf_counter()
     needle = needle or NeedleSpec()
     planner_options = dict(planner_options or {})
@@ -143,22 +181,26 @@ def plan_entry_area(scene, entry, target, needle: NeedleSpec | None = None, *, e
     else:
         eps = np.asarray(entry_points_override, dtype=float).reshape(-1, 3)
     seeds = np.random.SeedSequence(int(seed)).spawn(len(eps))
-    jobs = [(i, ep, seeds[i]) for i, ep in enumerate(eps)]
+    settings = (planner, planner_options, needle, target, cost)
+    jobs = [(i, ep, seeds[i], settings) for i, ep in enumerate(eps)]
     workers = min(max(1, int(workers)), len(eps))
     results: list[Evaluation | None] = [None] * len(eps)
-    if workers > 1:  # loaded once here and inherited by the forked workers, not loaded by each
+    if workers > 1 and pool is None:  # loaded once here and inherited by the forked workers
         warm_up(scene, needle)
     saved = dict(_WORKER)  # the serial backend initialises this process: restored afterwards
     try:
         # one worker: this process; else forked workers, so that the scene (clearance grid,
         # masks: ~100 MB for the built-in brain) is inherited instead of pickled to each. The
         # runner's default is spawn; fork is safe here because the planner is built in each
-        # child (the initializer) and nothing but read-only arrays is shared with the parent.
-        stream = runner.run_jobs(_plan_one, jobs, backend="serial" if workers == 1 else "process", workers=workers,
-                                 initializer=_init_worker, start_method="fork",
-                                 initargs=(scene, planner, planner_options, needle, target, cost))
+        # child and nothing but read-only arrays is shared with the parent.
+        if pool is not None:
+            stream = pool.run(jobs)
+        else:
+            stream = runner.run_jobs(_plan_one, jobs, backend="serial" if workers == 1 else "process",
+                                     workers=workers, initializer=_init_worker, start_method="fork",
+                                     initargs=(scene,))
         with contextlib.closing(stream):  # an error below stops the queued entry points too
-            for done, ((index, _, _), ev) in enumerate(stream, start=1):
+            for done, ((index, *_), ev) in enumerate(stream, start=1):
                 results[index] = ev
                 if on_progress:
                     on_progress(done, len(eps))
