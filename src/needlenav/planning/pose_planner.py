@@ -249,7 +249,7 @@ class _Context:
         for margin in (p.search_margin_mm, p.fallback_margin_mm):
             free = FreeSpace(self.problem, margin, p.margin_slope)
             ok = np.flatnonzero(forward)
-            ok = ok[free.points_free(pts[ok]).all(axis=1)] if len(ok) else ok
+            ok = ok[free.rows_free(pts[ok])] if len(ok) else ok
             n_free = max(n_free, len(ok))
             if not len(ok):
                 continue

@@ -171,6 +171,20 @@ def _free_points_margin(pts, entry, target, margin, slope, grid, inv, has_mask, 
                                    has_mask, mask, radius, occ, fwd, reach, band)
 
 
+@numba.njit(cache=True)
+def _rows_free_margin(pts, entry, target, margin, slope, grid, inv, has_mask, mask, radius, occ, fwd, reach, band,
+                      out):
+    """out[r] = every point of row r free (d_safe in the kernel); a row stops at its first blocked point."""
+    for r in range(pts.shape[0]):
+        ok = True
+        for i in range(pts.shape[1]):
+            if not point_free_margin(pts[r, i, 0], pts[r, i, 1], pts[r, i, 2], entry, target, margin, slope, grid,
+                                     inv, has_mask, mask, radius, occ, fwd, reach, band):
+                ok = False
+                break
+        out[r] = ok
+
+
 @numba.njit(cache=True, inline="always")
 def edge_free_margin(ax, ay, az, bx, by, bz, step, entry, target, margin, slope, grid, inv, has_mask, mask, radius,
                      occ, fwd, reach, band):
@@ -297,6 +311,17 @@ class FreeSpace:
         return (np.asarray(p.entry, dtype=np.float64), np.asarray(p.target, dtype=np.float64), float(self.margin_mm),
                 float(self.slope)) + self.lookup.kernel_args()
 
+    def rows_free(self, points: np.ndarray) -> np.ndarray:
+        """bool ndarray(R): all points of each row of ndarray(R, S, 3) free — ``points_free(points).all(-1)``,
+        but each row stops at its first blocked point (candidate curves, straight edges)."""
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+        out = np.empty(pts.shape[0], dtype=np.bool_)
+        if pts.shape[0] and pts.shape[1]:
+            _rows_free_margin(pts, *self.kernel_args(), out)
+        else:
+            out[:] = True
+        return out
+
     def point_free(self, x: float, y: float, z: float) -> bool:
         """One point, as a Python bool (OMPL's state validity callback)."""
         p = self.problem
@@ -312,4 +337,4 @@ class FreeSpace:
         count = max(2, int(np.ceil(longest / step_mm)) + 1)
         t = np.linspace(0.0, 1.0, count)
         pts = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]
-        return self.points_free(pts).all(axis=1)
+        return self.rows_free(pts)

@@ -159,7 +159,7 @@ def arc_raw_paths(problem: PlanningProblem, free: FreeSpace, kmax_fraction: floa
         centre = entry + (target - entry) / 2 - n * R * np.cos(half)
         pts = centre[:, None, :] + R * (np.cos(theta)[None, :, None] * n[:, None, :]
                                         + np.sin(theta)[None, :, None] * u)
-        ok = free.points_free(pts).all(axis=1)
+        ok = free.rows_free(pts)
         c = np.cos(half)
         for i in np.flatnonzero(ok):
             sc = problem.scene.surface_clearance(pts[i], problem.needle.radius_mm)
@@ -210,7 +210,7 @@ def bezier_raw_paths(problem: PlanningProblem, free: FreeSpace, angles_deg=(5, 1
     ok = kappa.max(axis=1) <= curvature_margin * problem.needle.kmax_per_mm
     idx = np.flatnonzero(ok)
     if len(idx):
-        idx = idx[free.points_free(pts[idx]).all(axis=1)]
+        idx = idx[free.rows_free(pts[idx])]
     lengths = polyline.length(pts[idx])
     order = idx[np.argsort(lengths, kind="stable")][:keep]
     return [(np.stack([entry, P1[i], P2[i], target]), np.ones(4)) for i in order]
