@@ -1,13 +1,19 @@
 """Evolutionary optimisation of NURBS weights and the controlled mutation."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from _planning_scenes import ball_scene, problem
 
+from needlenav.planning import kernels
 from needlenav.planning.eop import (
     EOPParams,
     Evaluator,
     _rank_probabilities,
+    _relax,
+    _relax_reference,
+    _support_counts,
     control_polygon,
     controlled_mutation,
     optimise_raw_path,
@@ -50,6 +56,62 @@ def test_compiled_kernel_and_numpy_path_agree():
     b = Evaluator(problem_, RAW, EOPParams(use_numba=False), free).evaluate(W)
     assert np.allclose(a["kappa"], b["kappa"]) and np.allclose(a["seg"], b["seg"])
     assert np.array_equal(a["obst"], b["obst"]) and np.allclose(a["F"], b["F"])
+
+
+def test_pairwise_sum_is_numpys_sum_to_the_last_bit():
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 7, 8, 9, 127, 128, 129, 255, 256, 257, 1000, 4097):
+        a = rng.standard_normal(n + 5) * 10.0 ** rng.uniform(-6, 6, n + 5)
+        assert kernels.pairwise_sum(a, 0, n) == a[:n].sum()
+        assert kernels.pairwise_sum(a, 3, n) == a[3:3 + n].sum()
+
+
+@pytest.mark.parametrize("spacing", [None, 6.0])
+def test_compiled_objective_is_the_numpy_formulas_to_the_last_bit(spacing):
+    # the kernel's F_obj, length, SD and support counts from its own samples equal the NumPy
+    # formulas of the reference path applied to those samples, bit for bit, so the EOP's
+    # comparisons decide as they would with NumPy
+    problem_ = pb()
+    free = FreeSpace(problem_, margin_mm=0.5)
+    params = EOPParams(control_spacing_mm=spacing, sample_spacing_mm=0.1)  # > 256 samples: pairwise splits
+    ev = Evaluator(problem_, control_polygon(RAW, 3, spacing), params, free)
+    W = np.exp(np.random.default_rng(2).uniform(-1.5, 1.5, (11, ev.n)))
+    W[:, [0, -1]] = 1.0
+    st = ev._evaluate(W)
+    _, kappa, speed, obst = ev.samples(W)
+    assert len(ev.u) > 256 and np.array_equal(st["kappa"], kappa) and np.array_equal(st["obst"], obst)
+    seg = 0.5 * (speed[..., 1:] + speed[..., :-1]) * np.diff(ev.u)
+    curv = kappa > ev.k_lim
+    length = np.where(np.isfinite(seg.sum(-1)), seg.sum(-1), 1e9)
+    sd = np.where(np.isfinite(np.std(kappa, axis=-1)), np.std(kappa, axis=-1), 1e6)
+    F = params.alpha * length + params.beta * obst.sum(-1) + params.gamma * curv.sum(-1) + params.delta * sd
+    assert np.array_equal(st["seg"], seg) and np.array_equal(st["curv"], curv)
+    assert np.array_equal(st["length"], length) and np.array_equal(st["sd"], sd) and np.array_equal(st["F"], F)
+    ks = np.arange(ev.n)
+    assert np.array_equal(st["cnt_obst"], _support_counts(obst, ev.support, ks))
+    assert np.array_equal(st["cnt_curv"], _support_counts(curv, ev.support, ks))
+    assert curv.any() and (obst.any() or spacing is not None)  # both counts exercised (the polygon is free)
+    ref = Evaluator(problem_, control_polygon(RAW, 3, spacing), replace(params, use_numba=False), free)._evaluate(W)
+    assert np.allclose(ref["F"], st["F"]) and np.array_equal(ref["cnt_obst"], st["cnt_obst"])
+    assert sorted(ev.evaluate(W)) == sorted(["W", "kappa", "seg", "obst", "curv", "length", "sd", "F"])
+
+
+@pytest.mark.parametrize("steps", [7, 1])
+def test_compiled_relaxation_takes_the_numpy_references_steps(steps):
+    problem_ = pb()
+    free = FreeSpace(problem_, margin_mm=0.5)
+    ev = Evaluator(problem_, control_polygon(RAW, 3, 6.0), EOPParams(ladder_steps=steps), free)
+    rng = np.random.default_rng(3)
+    moved = 0
+    for _ in range(12):
+        w = np.r_[1.0, np.exp(rng.uniform(-0.7, 0.7, ev.n - 2)), 1.0]
+        cur = ev._evaluate(w[None])
+        a, b = w.copy(), w.copy()
+        _relax(ev, a, cur)
+        _relax_reference(ev, b, cur)
+        assert np.array_equal(a, b)
+        moved += int((a != w).sum())
+    assert moved > 0
 
 
 def test_eop_finds_a_feasible_curve_round_an_obstacle():

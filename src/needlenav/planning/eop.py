@@ -22,7 +22,11 @@ Objective (thesis eq. of F_obj, after Jalel et al. 2015):
 Samples: the u values that put points ``sample_spacing_mm`` (0.25 mm) apart along the
 unit-weight curve (arc-length sampling, not the appendix's delta = 0.001 alone, which on
 a 100 mm path is 0.1 mm but on a 2-point path 10 mm). The basis functions at these u are
-computed once per raw path; the whole population is evaluated by array products.
+computed once per raw path; the whole population is evaluated by array products (with
+``use_numba``, by one compiled pass per batch, :mod:`.kernels`, the same arithmetic). With the
+compiled kernel each individual is evaluated on its own, so an individual's F_obj and its
+controlled mutation depend on its weights alone: weights seen before in a run (most children
+copy a parent) are looked up rather than evaluated or mutated again, with the same result.
 
 Generation (Fig. 3.3): linear rank-based roulette wheel (Razali & Geraghty 2011):
 rank = 2 - SP + 2 (SP - 1)(pos - 1)/(N_t - 1), pos = 1 for the worst, N_t for the best,
@@ -167,16 +171,33 @@ class Evaluator:
         self.knots = knot_vector(self.P, params.degree)
         unit = NurbsCurve(params.degree, self.P, np.ones(self.n), self.knots)
         self.u = unit.arc_length_parameters(params.sample_spacing_mm)
+        self.du = np.diff(self.u)
         self.basis = basis_functions(self.knots, params.degree, self.u, nderiv=2)
         self.support = (self.basis[0] > 0).T  # (n, S): samples each weight moves
+        # the support of N_k is one knot interval [u_k, u_{k+p+1}), so a contiguous sample range
+        # (N_k > 0 inside it): the samples [lo[k], hi[k]) (the compiled counts rely on it)
+        self.lo = np.argmax(self.support, axis=1).astype(np.int64)
+        self.hi = (self.lo + self.support.sum(1)).astype(np.int64)
+        if any(not self.support[k, self.lo[k]:self.hi[k]].all() for k in range(self.n)):
+            raise RuntimeError("the samples of a basis function's support are not contiguous")
+        self.classes = _classes(self.n, params.degree)
         self.k_lim = params.curvature_margin * problem.needle.kmax_per_mm
         # d_safe per sample, from the unit-weight curve (the margin is a profile along the
         # insertion, so its value at sample s barely moves when the weights do)
-        self.required = free.required(unit.evaluate(self.u))
+        self.required = free.required(rational_derivatives(self.basis, unit.weights, self.P)[0, 0])  # C(u)
         self.use_kernel = params.use_numba
         if self.use_kernel:
             self.first, self.compact = kernels.compact_basis(self.basis, params.degree)
             self.P_c = np.ascontiguousarray(self.P)
+            self.required = np.ascontiguousarray(self.required, dtype=np.float64)
+            self.lookup = free.lookup
+        else:
+            self.support_i = self.support.T.astype(np.int32)  # (S, n)
+        steps = np.arange(1, params.ladder_steps + 1)
+        g = params.ladder_ratio
+        self.factors_up = g ** (+1.0 * steps)  # obstacle repair ladder, w_k * g^j
+        self.factors_down = g ** (-1.0 * steps)  # curvature repair ladder, w_k / g^j
+        self.factors_relax = g ** (-steps / 2.0)  # relaxation ladder, w_k / g^(j/2)
 
     def samples(self, W: np.ndarray):
         """(points (T,S,3), kappa (T,S), speed (T,S), obstacle flags (T,S)) of weights (T,n)."""
@@ -190,23 +211,42 @@ class Evaluator:
         speed = np.linalg.norm(d1, axis=-1)
         return pts, kappa, speed, ~self.free.points_free_reference(pts, self.required)
 
-    def evaluate(self, W: np.ndarray) -> dict:
-        """Per-sample state and objective for weights ndarray(T, n)."""
+    def _evaluate(self, W: np.ndarray) -> dict:
+        """:meth:`evaluate` plus, per weight k, the obstacle and curvature flags within its support
+        ("cnt_obst", "cnt_curv" (T,n)) and their totals ("n_obst", "n_curv" (T,))."""
         W = np.atleast_2d(W)
+        p = self.params
+        if self.use_kernel:
+            (kappa, seg, obst, curv, length, sd, F, cnt_obst, cnt_curv, n_obst,
+             n_curv) = kernels.evaluate_objective(self.lookup, W, self.P_c, self.first, self.compact, self.required,
+                                                  self.du, self.lo, self.hi, self.k_lim, p.alpha, p.beta, p.gamma,
+                                                  p.delta)
+            return {"W": W, "kappa": kappa, "seg": seg, "obst": obst, "curv": curv, "length": length, "sd": sd,
+                    "F": F, "cnt_obst": cnt_obst, "cnt_curv": cnt_curv, "n_obst": n_obst, "n_curv": n_curv}
+        # the NumPy reference (the kernel does the same operations in the same order)
         _, kappa, speed, obst = self.samples(W)
         curv = kappa > self.k_lim
-        seg = 0.5 * (speed[..., 1:] + speed[..., :-1]) * np.diff(self.u)
+        seg = 0.5 * (speed[..., 1:] + speed[..., :-1]) * self.du
         length = seg.sum(-1)
         length = np.where(np.isfinite(length), length, 1e9)
         sd = np.std(kappa, axis=-1)
         sd = np.where(np.isfinite(sd), sd, 1e6)
-        p = self.params
-        F = p.alpha * length + p.beta * obst.sum(-1) + p.gamma * curv.sum(-1) + p.delta * sd
-        return {"W": W, "kappa": kappa, "seg": seg, "obst": obst, "curv": curv,
-                "length": length, "sd": sd, "F": F}
+        n_obst, n_curv = obst.sum(-1), curv.sum(-1)
+        F = p.alpha * length + p.beta * n_obst + p.gamma * n_curv + p.delta * sd
+        return {"W": W, "kappa": kappa, "seg": seg, "obst": obst, "curv": curv, "length": length, "sd": sd,
+                "F": F, "cnt_obst": obst.astype(np.int32) @ self.support_i,
+                "cnt_curv": curv.astype(np.int32) @ self.support_i, "n_obst": n_obst, "n_curv": n_curv}
+
+    def evaluate(self, W: np.ndarray) -> dict:
+        """Per-sample state and objective for weights ndarray(T, n)."""
+        st = self._evaluate(W)
+        return {key: st[key] for key in _STATE_KEYS}
 
     def curve(self, w: np.ndarray) -> NurbsCurve:
         return NurbsCurve(self.params.degree, self.P.copy(), np.asarray(w, dtype=float).copy(), self.knots.copy())
+
+
+_STATE_KEYS = ("W", "kappa", "seg", "obst", "curv", "length", "sd", "F")
 
 
 def _rank_probabilities(F: np.ndarray, sp: float) -> np.ndarray:
@@ -230,81 +270,138 @@ def _support_counts(flags: np.ndarray, support: np.ndarray, ks: np.ndarray) -> n
     return flags.astype(np.int32) @ support[ks].T.astype(np.int32)
 
 
+def _with_counts(ev: Evaluator, state: dict) -> dict:
+    """A state from :meth:`Evaluator.evaluate` with the per-support counts of :meth:`Evaluator._evaluate`."""
+    if "cnt_obst" in state:
+        return state
+    all_k = np.arange(ev.n)
+    return {**state, "cnt_obst": _support_counts(state["obst"], ev.support, all_k),
+            "cnt_curv": _support_counts(state["curv"], ev.support, all_k),
+            "n_obst": state["obst"].sum(-1), "n_curv": state["curv"].sum(-1)}
+
+
+def _ladder(ev: Evaluator, w: np.ndarray, ks: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """Rows w with w[ks] * factors[j], clipped to the weight bounds (ndarray(J, n))."""
+    p = ev.params
+    if ev.use_kernel:
+        return kernels.ladder(w, ks, factors, p.weight_min, p.weight_max)
+    W = np.repeat(w[None], len(factors), axis=0)
+    W[:, ks] = np.clip(w[ks][None] * factors[:, None], p.weight_min, p.weight_max)
+    return W
+
+
+def _row_state(ev: Evaluator, st: dict, W: np.ndarray, w: np.ndarray) -> dict | None:
+    """The state of w if it is a row of the batch W evaluated as st, else None. Exact with the kernel only
+    (every row is computed alone); the NumPy path's batched products may round differently."""
+    if not ev.use_kernel:
+        return None
+    rows = np.flatnonzero((W == w).all(1))
+    if not len(rows):
+        return None
+    j = rows[0]
+    return {key: value[j:j + 1] for key, value in st.items()}
+
+
 def controlled_mutation(ev: Evaluator, w: np.ndarray, state: dict | None = None) -> np.ndarray:
     """Algorithm 1 (appendix 6.2), vectorised over non-interfering control points; returns new weights."""
     p = ev.params
     w0 = np.asarray(w, dtype=float).copy()
-    base = state if state is not None else ev.evaluate(w0[None])
+    base = _with_counts(ev, state) if state is not None else ev._evaluate(w0[None])
     F0 = float(base["F"][0])
     w = w0.copy()
     g = p.ladder_ratio
-    steps = np.arange(1, p.ladder_steps + 1)
     cur = base
+    # cur is always the state of w; `fresh`: computed here (a caller's state is re-evaluated where the
+    # algorithm evaluates w, as before)
+    fresh = state is None
 
     def repair(flag_key: str, other_key: str, direction: float):
-        nonlocal w, cur
-        for ks in _classes(ev.n, p.degree):
-            flags = cur[flag_key][0]
-            own = _support_counts(flags[None], ev.support, ks)[0]
-            other = _support_counts(cur[other_key][0][None], ev.support, ks)[0]
+        nonlocal w, cur, fresh
+        own_key, oth_key = "cnt_" + flag_key, "cnt_" + other_key
+        factors = ev.factors_up if direction > 0 else ev.factors_down
+        for ks in ev.classes:
+            own = cur[own_key][0, ks]
             bad = own > 0
             if not bad.any():
                 continue
+            other = cur[oth_key][0, ks]
             ks_bad = ks[bad]
+            own_b, other_b = own[bad], other[bad]
             before = w[ks_bad].copy()
-            factors = g ** (direction * steps)  # (J,)
-            W = np.repeat(w[None], len(steps), axis=0)
-            W[:, ks_bad] = np.clip(w[ks_bad][None] * factors[:, None], p.weight_min, p.weight_max)
-            st = ev.evaluate(W)
-            c_own = _support_counts(st[flag_key], ev.support, ks_bad)  # (J, K)
-            c_other = _support_counts(st[other_key], ev.support, ks_bad)
-            allowed = (c_other <= other[bad]) & (c_own <= own[bad])
+            W = _ladder(ev, w, ks_bad, factors)
+            st = ev._evaluate(W)
+            c_own = st[own_key][:, ks_bad]  # (J, K)
+            allowed = (st[oth_key][:, ks_bad] <= other_b) & (c_own <= own_b)
+            choice = kernels.repair_choice(allowed, c_own, own_b)
             for col, k in enumerate(ks_bad):
-                ok = np.flatnonzero(allowed[:, col] & (c_own[:, col] == 0))
-                if len(ok):
-                    j = ok[0]
-                else:
-                    cand = np.flatnonzero(allowed[:, col] & (c_own[:, col] < own[bad][col]))
-                    if not len(cand):
-                        continue
-                    j = cand[np.argmin(c_own[cand, col])]
-                w[k] = W[j, k]
+                if choice[col] >= 0:
+                    w[k] = W[choice[col], k]
+            if fresh and np.array_equal(w[ks_bad], before):
+                # no step taken: the bisection below would evaluate w itself three times and keep it
+                continue
             # divide and conquer: bisect between the previous ladder step and the chosen one
             prev = np.where(w[ks_bad] != before, w[ks_bad] / g ** direction, w[ks_bad])
             fr = np.array([0.25, 0.5, 0.75])
             Wb = np.repeat(w[None], len(fr), axis=0)
             Wb[:, ks_bad] = prev[None] * (w[ks_bad] / prev)[None] ** fr[:, None]
-            stb = ev.evaluate(Wb)
-            cur_try = ev.evaluate(w[None])
-            target_own = _support_counts(cur_try[flag_key], ev.support, ks_bad)[0]
-            target_other = _support_counts(cur_try[other_key], ev.support, ks_bad)[0]
-            b_own = _support_counts(stb[flag_key], ev.support, ks_bad)
-            b_other = _support_counts(stb[other_key], ev.support, ks_bad)
-            good = (b_own <= target_own) & (b_other <= target_other)
+            stb = ev._evaluate(Wb)
+            cur_try = _row_state(ev, st, W, w) or ev._evaluate(w[None])
+            target_own = cur_try[own_key][0, ks_bad]
+            target_other = cur_try[oth_key][0, ks_bad]
+            good = (stb[own_key][:, ks_bad] <= target_own) & (stb[oth_key][:, ks_bad] <= target_other)
+            w_try = w.copy()
             for col, k in enumerate(ks_bad):
                 ok = np.flatnonzero(good[:, col])
                 if len(ok):
                     w[k] = Wb[ok[0], k]  # the smallest change that does as well
-            cur = ev.evaluate(w[None])
+            if np.array_equal(w, w_try):
+                cur = cur_try  # the same weights, evaluated alone
+            else:
+                cur = _row_state(ev, stb, Wb, w) or ev._evaluate(w[None])
+            fresh = True
 
-    if cur["obst"][0].any():
+    if cur["n_obst"][0]:
         repair("obst", "curv", +1.0)
-    if cur["curv"][0].any():
+    if cur["n_curv"][0]:
         repair("curv", "obst", -1.0)
-    if not cur["obst"][0].any() and not cur["curv"][0].any():
-        _relax(ev, w, cur)
-        cur = ev.evaluate(w[None])
+    if not cur["n_obst"][0] and not cur["n_curv"][0]:
+        w_try = w.copy()
+        last = _relax(ev, w, cur)
+        if not (fresh and np.array_equal(w, w_try)):
+            cur = (_row_state(ev, *last, w) if last is not None else None) or ev._evaluate(w[None])
     if float(cur["F"][0]) > F0:
         return w0
     return w
 
 
-def _relax(ev: Evaluator, w: np.ndarray, cur: dict) -> None:
-    """Lines 21-37: decrease interior weights while feasible and the local objective improves (in place)."""
+def _relax(ev: Evaluator, w: np.ndarray, cur: dict):
+    """Lines 21-37: decrease interior weights while feasible and the local objective improves (in place).
+
+    Returns (state, ladder) of the last class's ladder (to reuse a row), or None. With the kernel the
+    local objective is :func:`kernels.relax_choice` (the same operations as :func:`_relax_reference`)."""
+    if not ev.use_kernel:
+        _relax_reference(ev, w, cur)
+        return None
     p = ev.params
-    steps = np.arange(1, p.ladder_steps + 1)
-    factors = p.ladder_ratio ** (-steps / 2.0)
-    for ks in _classes(ev.n, p.degree):
+    k0, seg0, sd0 = cur["kappa"][0], cur["seg"][0], float(cur["sd"][0])
+    last = None
+    for ks in ev.classes:
+        W = kernels.ladder(w, ks, ev.factors_relax, p.weight_min, p.weight_max)
+        st = ev._evaluate(W)
+        choice = kernels.relax_choice(st["seg"], st["kappa"], st["cnt_obst"], st["cnt_curv"], k0, seg0, sd0, ks,
+                                      ev.lo, ev.hi, p.alpha, p.delta)
+        for col, k in enumerate(ks):
+            if choice[col] >= 0:
+                w[k] = W[choice[col], k]
+        last = (st, W)
+    return last
+
+
+def _relax_reference(ev: Evaluator, w: np.ndarray, cur: dict) -> None:
+    """:func:`_relax` in NumPy (the reference; the local objective with the other samples held)."""
+    p = ev.params
+    factors = ev.factors_relax
+    for ks in ev.classes:
         W = np.repeat(w[None], len(factors), axis=0)
         W[:, ks] = np.clip(w[ks][None] * factors[:, None], p.weight_min, p.weight_max)
         st = ev.evaluate(W)
@@ -338,6 +435,25 @@ def _crossover(W: np.ndarray, rng: np.random.Generator, p_cross: float) -> np.nd
             cut = int(rng.integers(1, n - 1))
             out[i, cut:], out[i + 1, cut:] = W[i + 1, cut:].copy(), W[i, cut:].copy()
     return out
+
+
+def _objectives(ev: Evaluator, W: np.ndarray, memo: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(W, F_obj (T,), infeasible (T,) bool) of weights W (T,n); ``memo`` (weights bytes -> (F, infeasible))
+    skips the rows evaluated before (None: evaluate all)."""
+    W = np.atleast_2d(W)
+    if memo is None:
+        st = ev._evaluate(W)
+        return W, st["F"], (st["n_obst"] > 0) | (st["n_curv"] > 0)
+    keys = [row.tobytes() for row in W]
+    todo = [i for i, key in enumerate(keys) if key not in memo]
+    if todo:
+        st = ev._evaluate(W[todo])
+        bad = (st["n_obst"] > 0) | (st["n_curv"] > 0)
+        for j, i in enumerate(todo):
+            memo[keys[i]] = (st["F"][j], bad[j])
+    F = np.array([memo[key][0] for key in keys])
+    bad = np.array([memo[key][1] for key in keys], dtype=bool)
+    return W, F, bad
 
 
 @dataclass(frozen=True, eq=False)
@@ -398,42 +514,56 @@ def optimise_raw_path_all(problem: PlanningProblem, vertices: np.ndarray, rng, p
     W = np.repeat(base[None], T, axis=0)
     spread = np.log(params.init_spread)
     W[1:, 1:-1] = base[1:-1] * np.exp(rng.uniform(-spread, spread, size=(T - 1, n - 2)))
-    pop = ev.evaluate(W)
+    # the population is (weights, F_obj, infeasible). With the kernel, F_obj and the controlled mutation
+    # are functions of the weights alone (module docstring): most children copy a parent, and about half
+    # the mutated ones were mutated before, so both are looked up by the weights' bytes.
+    memo = {} if ev.use_kernel else None
+    mutated = {} if ev.use_kernel else None
+    pop_W, pop_F, pop_bad = _objectives(ev, W, memo)
     best_F, stale, generations = np.inf, 0, 0
     for _ in range(params.iterations):
         if deadline is not None and time.perf_counter() >= deadline:
             break
         generations += 1
-        prob = _rank_probabilities(pop["F"], params.selective_pressure)
-        parents = pop["W"][rng.choice(T, size=T, p=prob)]
+        prob = _rank_probabilities(pop_F, params.selective_pressure)
+        parents = pop_W[rng.choice(T, size=T, p=prob)]
         child = _crossover(parents, rng, params.p_cross)
         mutate = rng.random(T) < params.p_mut
         if mutate.any():
             for i in np.flatnonzero(mutate):
-                child[i] = controlled_mutation(ev, child[i])
-        kids = ev.evaluate(child)
-        merged = {key: np.concatenate([pop[key], kids[key]]) for key in pop}
-        best = np.argsort(merged["F"], kind="stable")[:T]
-        pop = {key: value[best] for key, value in merged.items()}
+                if mutated is None:
+                    child[i] = controlled_mutation(ev, child[i])
+                    continue
+                key = child[i].tobytes()
+                if key not in mutated:
+                    mutated[key] = controlled_mutation(ev, child[i])
+                child[i] = mutated[key]
+        kid_W, kid_F, kid_bad = _objectives(ev, child, memo)
+        merged_F = np.concatenate([pop_F, kid_F])
+        best = np.argsort(merged_F, kind="stable")[:T]
+        pop_W, pop_F = np.concatenate([pop_W, kid_W])[best], merged_F[best]
+        pop_bad = np.concatenate([pop_bad, kid_bad])[best]
         # stop early once the best individual is feasible and has not improved for
         # `patience` generations (N_iter is the maximum)
-        top_feasible = not (pop["obst"][0].any() or pop["curv"][0].any())
-        if pop["F"][0] < best_F - params.tolerance:
-            best_F, stale = pop["F"][0], 0
+        top_feasible = not pop_bad[0]
+        if pop_F[0] < best_F - params.tolerance:
+            best_F, stale = pop_F[0], 0
         else:
             stale += 1
         if params.patience and stale >= (params.patience if top_feasible else 2 * params.patience):
             break  # an infeasible population that has not improved for 2 x patience rarely recovers
-    feasible = ~(pop["obst"].any(-1) | pop["curv"].any(-1))
-    order = [i for i in np.argsort(pop["F"], kind="stable") if feasible[i]]
+    feasible = ~pop_bad
+    order = [i for i in np.argsort(pop_F, kind="stable") if feasible[i]]
     curves, objs, seen = [], [], []
+    seen_bytes = set()
     for i in order:
-        w = pop["W"][i]
-        if any(np.allclose(w, s) for s in seen):
-            continue
+        w = pop_W[i]
+        if w.tobytes() in seen_bytes or any(np.allclose(w, s) for s in seen):
+            continue  # (identical weights are close: the set only saves the comparisons)
         seen.append(w)
+        seen_bytes.add(w.tobytes())
         curves.append(ev.curve(w))
-        objs.append(float(pop["F"][i]))
+        objs.append(float(pop_F[i]))
         if len(curves) >= params.keep:
             break
     return EOPResult(curves=tuple(curves), objective=tuple(objs), generations=generations)
