@@ -100,3 +100,19 @@ def test_curve_round_trips_through_its_plan_json_dict():
     back = NurbsCurve.from_dict(d)
     u = np.linspace(0, 1, 9)
     assert np.allclose(back.evaluate(u), c.evaluate(u))
+
+
+@pytest.mark.parametrize("degree", [1, 2, 3, 4])
+def test_compiled_derivatives_equal_the_vectorised_reference(degree):
+    """NurbsCurve.derivatives (A2.3 per u, compiled) = basis_functions + rational_derivatives, knots included."""
+    from needlenav.geometry.nurbs import basis_functions, rational_derivatives
+
+    rng = np.random.default_rng(degree)
+    for _ in range(20):
+        n = int(rng.integers(degree + 1, 14))
+        P, w = rng.normal(size=(n, 3)) * 20, np.exp(rng.uniform(-1.5, 1.5, n))
+        c = NurbsCurve.clamped(P, w, degree=degree)
+        u = np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 100), c.knots])
+        ref = rational_derivatives(basis_functions(c.knots, degree, u, 2), w, P)[:, 0]
+        scale = np.abs(ref).max(axis=(1, 2), keepdims=True) + 1.0
+        assert np.all(np.abs(c.derivatives(u) - ref) <= 1e-12 * scale)

@@ -158,3 +158,23 @@ def test_chord_frame_helper_rules():
         chord_axis(o, o)
     with pytest.raises(ValueError, match="helper"):
         chord_frame(o, [1.0, 0, 0], "y")
+
+
+@pytest.mark.parametrize("distance", [20.0, 60.0, 140.0, 150.0, 200.0])
+def test_the_box_holds_every_point_of_the_volume(distance):
+    """bounds() is tight (the sampler scans its grid) but must hold all of A u B."""
+    rng = np.random.default_rng(1)
+    entry = np.array([3.0, -2.0, 5.0])
+    target = entry + distance * Rotation.random(random_state=2).apply([1.0, 0.0, 0.0])
+    ksv = KinematicSearchVolume.build(entry, target, 1 / 71.4)
+    # points of the (axial, radial) half-plane well beyond the volume, revolved about the axis
+    x = rng.uniform(-50, distance + 200, 400_000)
+    y = rng.uniform(0, 150, 400_000)
+    keep = ksv.contains_2d(x, y)
+    assert keep.sum() > 20
+    _, a, b, _ = chord_frame(entry, target, helper="z")
+    phi = rng.uniform(0, 2 * np.pi, keep.sum())
+    pts = (entry + x[keep, None] * ksv.axis
+           + y[keep, None] * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b))
+    lo, hi = ksv.bounds()
+    assert np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .polyline import cumulative_length, length, segment_lengths
@@ -120,6 +121,80 @@ def rational_derivatives(basis: np.ndarray, weights: np.ndarray, control_points:
     return np.stack([C, C1, C2])
 
 
+@numba.njit(cache=True)
+def _curve_derivatives(U, p, P, W, u, out):
+    """out[k, s] = C^(k)(u[s]), k = 0, 1, 2, of one NURBS: the p + 1 non-zero basis functions and
+    their derivatives at each u (NURBS Book A2.3, DersBasisFuns), then eq. 4.8. The span is
+    :func:`basis_functions`'s (searchsorted right, clipped to [p, n]), so u = 1 is in the last one."""
+    m = U.shape[0] - 1
+    n = m - p - 1
+    nd = min(2, p)
+    ndu = np.empty((p + 1, p + 1))
+    left = np.empty(p + 1)
+    right = np.empty(p + 1)
+    a = np.empty((2, p + 1))
+    ders = np.zeros((3, p + 1))
+    for s in range(u.shape[0]):
+        x = u[s]
+        i = min(max(np.searchsorted(U, x, side="right") - 1, p), n)
+        ndu[0, 0] = 1.0
+        for j in range(1, p + 1):
+            left[j] = x - U[i + 1 - j]
+            right[j] = U[i + j] - x
+            saved = 0.0
+            for r in range(j):
+                ndu[j, r] = right[r + 1] + left[j - r]
+                temp = ndu[r, j - 1] / ndu[j, r]
+                ndu[r, j] = saved + right[r + 1] * temp
+                saved = left[j - r] * temp
+            ndu[j, j] = saved
+        ders[:, :] = 0.0
+        for j in range(p + 1):
+            ders[0, j] = ndu[j, p]
+        for r in range(p + 1):
+            s1, s2 = 0, 1
+            a[0, 0] = 1.0
+            for k in range(1, nd + 1):
+                d = 0.0
+                rk, pk = r - k, p - k
+                if r >= k:
+                    a[s2, 0] = a[s1, 0] / ndu[pk + 1, rk]
+                    d = a[s2, 0] * ndu[rk, pk]
+                j1 = 1 if rk >= -1 else -rk
+                j2 = k - 1 if r - 1 <= pk else p - r
+                for j in range(j1, j2 + 1):
+                    a[s2, j] = (a[s1, j] - a[s1, j - 1]) / ndu[pk + 1, rk + j]
+                    d += a[s2, j] * ndu[rk + j, pk]
+                if r <= pk:
+                    a[s2, k] = -a[s1, k - 1] / ndu[pk + 1, r]
+                    d += a[s2, k] * ndu[r, pk]
+                ders[k, r] = d
+                s1, s2 = s2, s1
+        f = float(p)
+        for k in range(1, nd + 1):
+            for j in range(p + 1):
+                ders[k, j] *= f
+            f *= p - k
+        # A^(k) = sum N^(k) w P, w^(k) = sum N^(k) w; C = A/w, C' = (A' - w'C)/w, C'' = (A'' - 2w'C' - w''C)/w
+        for c in range(3):
+            a0 = a1 = a2 = 0.0
+            w0 = w1 = w2 = 0.0
+            for j in range(p + 1):
+                wj = W[i - p + j]
+                pc = P[i - p + j, c]
+                a0 += ders[0, j] * wj * pc
+                a1 += ders[1, j] * wj * pc
+                a2 += ders[2, j] * wj * pc
+                w0 += ders[0, j] * wj
+                w1 += ders[1, j] * wj
+                w2 += ders[2, j] * wj
+            c0 = a0 / w0
+            c1 = (a1 - w1 * c0) / w0
+            out[0, s, c] = c0
+            out[1, s, c] = c1
+            out[2, s, c] = (a2 - 2.0 * w1 * c1 - w2 * c0) / w0
+
+
 def curvature(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
     """True curvature |C' x C''| / |C'|^3 (mm^-1) from first and second derivatives (...,3)."""
     cross = np.linalg.norm(np.cross(d1, d2), axis=-1)
@@ -155,9 +230,14 @@ class NurbsCurve:
         return cls(degree=degree, control_points=P, weights=w, knots=knot_vector(P, degree))
 
     def derivatives(self, u: np.ndarray) -> np.ndarray:
-        """ndarray(3, S, 3): C(u), C'(u), C''(u)."""
-        basis = basis_functions(self.knots, self.degree, u, nderiv=2)
-        return rational_derivatives(basis, self.weights, self.control_points)[:, 0]
+        """ndarray(3, S, 3): C(u), C'(u), C''(u) (compiled, only the p + 1 non-zero basis functions
+        per u; :func:`basis_functions` + :func:`rational_derivatives` is the vectorised reference)."""
+        u = np.ascontiguousarray(np.atleast_1d(np.asarray(u, dtype=np.float64)))
+        out = np.empty((3, len(u), 3))
+        _curve_derivatives(np.ascontiguousarray(self.knots, dtype=np.float64), int(self.degree),
+                           np.ascontiguousarray(self.control_points, dtype=np.float64),
+                           np.ascontiguousarray(self.weights, dtype=np.float64), u, out)
+        return out
 
     def evaluate(self, u: np.ndarray) -> np.ndarray:
         """ndarray(S,3): points C(u)."""

@@ -37,7 +37,8 @@ offspring together (elitist (mu + lambda) replacement), so the best feasible ind
 is never lost. After N_iter generations (or earlier, once the best individual is feasible
 and F_obj has not improved by 1e-4 for ``patience`` = 8 generations, or infeasible and
 stale for 16: most raw paths in a KSV are nearly straight and converge in a few
-generations) the feasible individuals (no P_o, no P_c) are
+generations; with ``first_feasible``, as soon as any individual is feasible — a first
+path for an anytime caller, not the optimum) the feasible individuals (no P_o, no P_c) are
 returned best first; none -> no solution for this raw path.
 
 Controlled mutation (Algorithm 1, appendix 6.2). Changing w_k moves the curve only where
@@ -123,6 +124,7 @@ class EOPParams:
     ladder_steps: int = 7
     keep: int = 3  # feasible individuals returned per raw path
     patience: int = 8  # generations without improvement (best feasible) before stopping; 0 = never
+    first_feasible: bool = False  # stop as soon as one individual is feasible (a first path, not the best)
     tolerance: float = 1e-4  # an improvement of F_obj smaller than this is none
     control_spacing_mm: float | None = None  # subdivide raw-path edges longer than this (None: never)
     use_numba: bool = True  # the compiled evaluation kernel; False: the NumPy reference (same arithmetic)
@@ -524,6 +526,8 @@ def optimise_raw_path_all(problem: PlanningProblem, vertices: np.ndarray, rng, p
     for _ in range(params.iterations):
         if deadline is not None and time.perf_counter() >= deadline:
             break
+        if params.first_feasible and not pop_bad.all():
+            break  # a first path is wanted, not the best: stop at the first feasible individual
         generations += 1
         prob = _rank_probabilities(pop_F, params.selective_pressure)
         parents = pop_W[rng.choice(T, size=T, p=prob)]

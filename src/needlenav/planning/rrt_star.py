@@ -214,6 +214,7 @@ def _grow_block(samples, is_goal, pts, parent, cost, child, sib, state, best, re
     iteration; returns the iterations run."""
     stack = np.empty(pts.shape[0], dtype=np.int64)
     d = np.empty(pts.shape[0])
+    through = np.empty(pts.shape[0])
     for it in range(samples.shape[0]):
         n, goal = state[0], state[1]
         q = samples[it].copy()
@@ -226,16 +227,17 @@ def _grow_block(samples, is_goal, pts, parent, cost, child, sib, state, best, re
         nearest = np.argmin(d[:n])
         if goal_sample and goal >= 0:
             # TP again: try a shorter way into it (the best `through` first whose edge is free)
-            through = cost[:n] + d[:n]
-            order = np.argsort(through, kind="mergesort")
-            for j in range(n):
-                v = order[j]
-                if d[v] > reach or through[v] >= cost[goal] - 1e-9:
-                    continue
+            for i in range(n):
+                through[i] = cost[i] + d[i] if d[i] <= reach and cost[i] + d[i] < cost[goal] - 1e-9 else np.inf
+            for _ in range(n):
+                v = np.argmin(through[:n])  # the next best (lowest index on ties, as a stable sort)
+                if through[v] == np.inf:
+                    break
                 if edge_free_margin(pts[v, 0], pts[v, 1], pts[v, 2], q[0], q[1], q[2], step, entry, target, margin,
                                     slope, grid, inv, has_mask, mask, radius, occ, fwd, reach_idx, band):
                     _reparent(parent, cost, child, sib, stack, goal, v, through[v])
                     break
+                through[v] = np.inf
         elif d[nearest] > 1e-9:
             if d[nearest] > reach:  # steer towards the sample
                 f = reach / d[nearest]
@@ -251,22 +253,22 @@ def _grow_block(samples, is_goal, pts, parent, cost, child, sib, state, best, re
                     n_vertices[it] = n
                     continue
             # choose parent: the `limit` best through-costs within reach, first with a free edge
-            through = cost[:n] + d[:n]
-            order = np.argsort(through, kind="mergesort")
-            p, tried = -1, 0
-            for j in range(n):
-                v = order[j]
-                if d[v] > reach:
-                    continue
-                tried += 1
-                if tried > limit:
+            # (selected one at a time: the first candidate's edge is usually free, so this is
+            # O(n) where sorting every through-cost was O(n log n) per iteration)
+            for i in range(n):
+                through[i] = cost[i] + d[i] if d[i] <= reach else np.inf
+            p = -1
+            for _ in range(min(limit, n)):
+                v = np.argmin(through[:n])
+                if through[v] == np.inf:
                     break
                 if edge_free_margin(pts[v, 0], pts[v, 1], pts[v, 2], q[0], q[1], q[2], step, entry, target, margin,
                                     slope, grid, inv, has_mask, mask, radius, occ, fwd, reach_idx, band):
                     p = v
                     break
+                through[v] = np.inf
             if p >= 0:
-                _add(pts, parent, cost, child, sib, n, q, p, through[p])
+                _add(pts, parent, cost, child, sib, n, q, p, cost[p] + d[p])
                 added[it] = True
                 state[0] = n + 1
                 if goal_sample:

@@ -114,8 +114,14 @@ class KinematicSearchVolume:
 
     @property
     def axial_range_mm(self) -> tuple[float, float]:
-        xb, _ = self.centre_b
-        return 0.0, max(self.distance_mm, xb + self.radius_mm)
+        """(0, the largest x of A u B): A ends at x_B; B (inside circle B, y >= 0) reaches
+        x_B + r when its centre is at y_B >= 0, else only x_B + sqrt(r^2 - y_B^2) — the cap
+        above the axis, which ends at TP (circle B passes through it). A tight box keeps
+        the grid the sampler scans small (for D = 60 mm: 60 mm long, not 107)."""
+        xb, yb = self.centre_b
+        r = self.radius_mm
+        cap = xb + r if yb >= 0 else xb + math.sqrt(max(r * r - yb * yb, 0.0))
+        return 0.0, max(self.distance_mm, xb, cap) + 1e-9 * max(r, 1.0)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """World axis-aligned box (lo, hi) that holds the volume."""

@@ -276,7 +276,10 @@ class KSVPlanner:
             if self.params.first_path or self._chord_keeps_margin(problem):
                 return self._finish(chord, [], timing, t0, c0)
         reasons = []
-        for i, attempt in enumerate(self.attempts(problem)):
+        attempts = self.attempts(problem)
+        if self.params.first_path:  # the closed-form arcs take milliseconds: a first path is likeliest there
+            attempts.sort(key=lambda a: a.region is not RawPathFamily.ARCS)
+        for i, attempt in enumerate(attempts):
             if chord is not None and i >= self.n_ksv_attempts:
                 break
             result, why = self._try(problem, attempt, rng, timing, t0)
@@ -362,6 +365,8 @@ class KSVPlanner:
             if family is not None:
                 return None, f"no free {family.value}"
             return None, f"no raw path ({n_grid} free grid samples)"
+        if p.first_path and family is not None:  # each is already a curvature-bounded NURBS: verify it as it is
+            return self._first_closed_form(problem, raws[::-1], attempt, timing, t_start)
         # shortest raw path first; consecutive raw paths differ little, so after
         # `give_up_after` EOP failures in a row the attempt is abandoned
         chosen = raws[::-1] if p.optimise_last is None else raws[::-1][:p.optimise_last]
@@ -398,6 +403,21 @@ class KSVPlanner:
                 "optimised": len(chosen), "free_grid_samples": n_grid, "raw_path_vertices": n_vertices,
                 "rejected_by_verification": n_rejected}
         return PathResult(points=points, curve=curve, timing_s={}, info=info), ""
+
+
+    def _first_closed_form(self, problem, raws, attempt, timing, t_start) -> tuple[PathResult | None, str]:
+        """First-path mode: the first closed-form curve (control points, weights) that verifies."""
+        p = self.params
+        for ctrl, weights in raws:
+            curve = NurbsCurve.clamped(ctrl, weights, degree=3)
+            points = curve.resample(p.output_spacing_mm)
+            points[0], points[-1] = problem.entry, problem.target
+            if verify_path(problem, points, curve).ok:
+                timing.setdefault("first_verified", time.perf_counter() - t_start)
+                m = path_metrics(problem, points, curve, p.cost)
+                return PathResult(points=points, curve=curve, timing_s={},
+                                  info={"attempt": attempt.label, "cost": m["cost"]}), ""
+        return None, f"{len(raws)} {attempt.region.value}, none verified"
 
 
 class KSVThesisPlanner(KSVPlanner):
