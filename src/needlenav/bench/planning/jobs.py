@@ -7,8 +7,9 @@ Jobs (one planner run each, all independent, each with its own seed):
   ``--quick``; the first is the free point nearest the area's centre EP0).
 - ``t32``: Table 3.2 — 5 repetitions of the KSV planner (rep 1..5 in the seed) on entry area 1's
   centre; A* is deterministic and its ``grid`` row for that point is the reference.
-- ``first``: the KSV planner stopped at its first raw path (``max_solutions = 1``) on each
-  area's centre: our time to the first curvature-feasible path, beside OMPL's.
+- ``first``: the KSV planner stopped at its first verified path (``KSVParams(first_path=True)``:
+  the chord, a closed-form arc, or the RRT*'s sol_1 with the EOP's first feasible NURBS) on
+  each area's centre: our time to the first curvature-feasible path, beside OMPL's.
 
 Every job's path is planned, verified and measured by :func:`needlenav.planning.evaluate.evaluate`
 (curvature verified only for curvature-bounded planners): a path that fails verification is
@@ -30,7 +31,6 @@ from ...errors import BadInputError
 from ...planning.evaluate import evaluate
 from ...planning.problem import NeedleSpec, PlanningProblem
 from ...planning.registry import PLANNER_TABLE, get_planner, missing_dependency
-from ...planning.rrt_star import RRTStarParams
 from ...scene.entry import entry_points
 from ...scene.loading import load_scene
 
@@ -92,8 +92,8 @@ def run_job(job: dict) -> dict:
     scene = load_bench_scene(job["scene"])
     problem = PlanningProblem(scene, np.asarray(job["entry"], float), np.asarray(job["target"], float), NeedleSpec())
     options = dict(job.get("options") or {})
-    if job["kind"] == "first":
-        options["rrt"] = RRTStarParams(max_solutions=1)
+    if job["kind"] == "first":  # the planner's first-path mode: stopped at its first verified path
+        options["first_path"] = True
     planner = get_planner(job["method"], **options)
     ev = evaluate(problem, planner, np.random.default_rng(np.random.SeedSequence(job["seed_key"])))
     record = {k: job[k] for k in ("key", "kind", "method", "query", "entry_index", "rep", "entry")}

@@ -252,13 +252,16 @@ def render_report(config, queries, entries, summary, st, records) -> str:
         L.append("|---|---|---|---|---|")
         for m in ("ellipsoidal", "ksv"):
             v = t3[m]
-            L.append(f"| {m} [s] | {_f(v[0])} | {_f(v[1])} | {_f(v[2])} | {' / '.join(_f(x) for x in THESIS_TABLE_3_3[m])} |")
+            label = t3.get("ksv_method", "ksv") if m == "ksv" else m
+            L.append(f"| {label} [s] | {_f(v[0])} | {_f(v[1])} | {_f(v[2])} | "
+                     f"{' / '.join(_f(x) for x in THESIS_TABLE_3_3[m])} |")
         L.append("")
         L.append(f"Raw-path time ratio ellipsoidal / KSV: median of per-trial ratios {_f(t3['median_ratio_ellipsoidal_over_ksv'])}×, "
                  f"ratio of medians {_f(t3['ratio_of_medians'])}× (thesis: 96.75 / 4.28 ≈ 22.6×).\n")
-        runs = {m: table_3_3_runs(records, m) for m in ("ellipsoidal", "ksv")}
+        ksv_method = t3.get("ksv_method", "ksv")
+        runs = {m: table_3_3_runs(records, m) for m in ("ellipsoidal", ksv_method)}
         failed = [f"{m} {q}" for m, by_q in runs.items() for q, r in by_q.items()
-                  if not r["success"] and q in runs["ellipsoidal"] and q in runs["ksv"]]
+                  if not r["success"] and q in runs["ellipsoidal"] and q in runs[ksv_method]]
         L.append("Times are measured by the bench around each planner call; the raw-path time is the planner's "
                  "stage time. A planner that fails reports no stage times, so a failed trial counts with the total "
                  "time of its planner call (its search and whatever followed before it gave up: an upper bound)"

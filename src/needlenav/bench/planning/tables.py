@@ -221,7 +221,10 @@ def _table_3_3(records) -> dict:
     def raw_times(method):
         return {q: raw_path_seconds(r) for q, r in table_3_3_runs(records, method).items()}
 
-    ks, el = raw_times("ksv"), raw_times("ellipsoidal")
+    # the thesis's KSV (``ksv-thesis``) when it ran: ours returns a chord that keeps the margin
+    # without any search, which is not the search Table 3.3 times
+    ksv_method = "ksv-thesis" if table_3_3_runs(records, "ksv-thesis") else "ksv"
+    ks, el = raw_times(ksv_method), raw_times("ellipsoidal")
     common = sorted(set(ks) & set(el))
     a, b = np.array([el[q] for q in common]), np.array([ks[q] for q in common])
     stat, p = stats.wilcoxon_pair(a, b) if len(common) >= 2 else (float("nan"), float("nan"))
@@ -229,7 +232,7 @@ def _table_3_3(records) -> dict:
     def pct(v):
         return [float(np.percentile(v, q)) for q in (25, 50, 75)] if len(v) else None
 
-    return {"trials": len(common), "ellipsoidal": pct(a), "ksv": pct(b), "wilcoxon_p": p,
+    return {"trials": len(common), "ksv_method": ksv_method, "ellipsoidal": pct(a), "ksv": pct(b), "wilcoxon_p": p,
             "median_ratio_ellipsoidal_over_ksv": float(np.median(a / b)) if len(common) else None,
             "ratio_of_medians": float(np.median(a) / np.median(b)) if len(common) else None}
 
@@ -237,7 +240,7 @@ def _table_3_3(records) -> dict:
 def _first_feasible(records, methods) -> dict:
     """Time to the first curvature-feasible path: ours (``first`` jobs, else KSV total) vs OMPL."""
     ours_first = {r["query"]: r["seconds"]["total"] for r in records if r["kind"] == "first" and r["success"]}
-    source = "ksv stopped at its first raw path (max_solutions = 1)"
+    source = "ksv stopped at its first verified path (first_path = True)"
     if not ours_first:
         ours_first = {r["query"]: r["seconds"]["total"] for r in records
                       if r["kind"] == "grid" and r["method"] == "ksv" and r["entry_index"] == 0 and r["success"]}
