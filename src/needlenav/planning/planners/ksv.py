@@ -63,12 +63,14 @@ is the raw-path search of the first attempt alone (what Table 3.3 times);
 ``first_verified`` is the time from the call to the first verified path in hand (the
 chord, or the first raw path's first verified NURBS), what an anytime user waits for.
 
-First path (``KSVParams(first_path=True)``): the same cascade,
-stopped at the first verified path — the RRT* stops at its first raw path (sol_1) and the
-EOP at its first feasible individual that verifies (``first_feasible``) — for replanning
-and for the time-to-first-path comparison with planners that return their first feasible
-path (OMPL's, the UNC steerable-needle planner). Its path is feasible and verified but
-not optimised: sol_1 is the longest raw path of a run.
+First path (``KSVParams(first_path=True)``): the same attempts, stopped at the first
+verified path, for an anytime caller and for the time-to-first-path comparison with
+planners that return their first feasible path (OMPL's, the UNC steerable-needle planner).
+The chord is returned whenever it verifies; the closed-form arcs (milliseconds) come
+before the KSV and are verified as they are (each is an exact NURBS of constant curvature
+<= 0.95 k_max); in a search attempt the RRT* stops at its first raw path (sol_1) and the
+EOP at its first feasible individual (``EOPParams.first_feasible``). The path is feasible
+and verified but not optimised (sol_1 is the longest raw path of a run).
 """
 
 from __future__ import annotations
@@ -403,7 +405,6 @@ class KSVPlanner:
                 "optimised": len(chosen), "free_grid_samples": n_grid, "raw_path_vertices": n_vertices,
                 "rejected_by_verification": n_rejected}
         return PathResult(points=points, curve=curve, timing_s={}, info=info), ""
-
 
     def _first_closed_form(self, problem, raws, attempt, timing, t_start) -> tuple[PathResult | None, str]:
         """First-path mode: the first closed-form curve (control points, weights) that verifies."""
