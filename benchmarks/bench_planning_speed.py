@@ -229,7 +229,9 @@ def quality(before: dict, after: dict) -> dict:
                 for k in pairs:
                     pairs[k].append((b[i][k], a[i][k]))
     out = {"failures": fails, "fr_median": {k: float(np.median(v)) for k, v in fr.items()}}
-    better = {"cost": np.less, "d_min_mm": np.greater, "normalized_length_pct": np.less}
+    # better by more than rounding (1e-9): a path found again differs from itself in the last bits
+    better = {"cost": lambda a, b: a < b - 1e-9, "d_min_mm": lambda a, b: a > b + 1e-9,
+              "normalized_length_pct": lambda a, b: a < b - 1e-9}
     for k, v in pairs.items():
         b, a = np.array(v).T
         stat, p = wilcoxon_pair(a, b)

@@ -195,7 +195,10 @@ class PoseRegion:
         return EllipsoidRegion(self.reach.tip, np.asarray(self.target, float), self.semi_minor_mm)
 
     def contains(self, points) -> np.ndarray:
-        return self.reach.contains(points) & self._ellipsoid().contains(points)
+        points = np.asarray(points, dtype=float)
+        inside = self._ellipsoid().contains(points)  # the cheap test first: R only where it holds
+        inside[inside] = self.reach.contains(points[inside])
+        return inside
 
     def bounds(self):
         return self._ellipsoid().bounds()

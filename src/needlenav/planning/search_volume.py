@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..geometry.frames import chord_axis
@@ -151,6 +152,16 @@ def b_centre(D: float, r: float) -> tuple[float, float] | None:
     return min(cands, key=lambda c: c[1])
 
 
+@numba.njit(cache=True)
+def _focal_sum_within(points, e, t, limit, out):
+    """out[i] = |p_i - e| + |p_i - t| <= limit (the grid scan of a large ellipsoid, compiled)."""
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        de = np.sqrt((x - e[0]) ** 2 + (y - e[1]) ** 2 + (z - e[2]) ** 2)
+        dt = np.sqrt((x - t[0]) ** 2 + (y - t[1]) ** 2 + (z - t[2]) ** 2)
+        out[i] = de + dt <= limit
+
+
 @dataclass(frozen=True, eq=False)
 class EllipsoidRegion:
     """Prolate spheroid with foci ``entry`` and ``target`` and minor semi-axis ``semi_minor_mm``.
@@ -172,8 +183,11 @@ class EllipsoidRegion:
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, dtype=float)
-        s = np.linalg.norm(points - self.entry, axis=-1) + np.linalg.norm(points - self.target, axis=-1)
-        return s <= 2.0 * self.semi_major_mm + 1e-9
+        flat = np.ascontiguousarray(points.reshape(-1, 3))
+        out = np.empty(len(flat), dtype=np.bool_)
+        _focal_sum_within(flat, np.asarray(self.entry, dtype=float), np.asarray(self.target, dtype=float),
+                          2.0 * self.semi_major_mm + 1e-9, out)
+        return out.reshape(points.shape[:-1])
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         axis, D = chord_axis(self.entry, self.target)
