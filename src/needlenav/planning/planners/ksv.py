@@ -276,7 +276,8 @@ class KSVPlanner:
         if chord is not None:
             timing["first_verified"] = time.perf_counter() - t0
             if self.params.first_path or self._chord_keeps_margin(problem):
-                return self._finish(chord, [], timing, t0, c0)
+                # no search ran: no stage times (Table 3.3 must not read a 0 s search)
+                return self._finish(chord, [], {"first_verified": timing["first_verified"]}, t0, c0)
         reasons = []
         attempts = self.attempts(problem)
         if self.params.first_path:  # the closed-form arcs take milliseconds: a first path is likeliest there
