@@ -26,12 +26,12 @@ Steps (thesis Fig. 3.1):
 Entry points run as jobs of :func:`needlenav.jobs.runner.run_jobs` (``serial`` for one
 worker, else ``process`` with forked workers that inherit the scene — warmed up first,
 :func:`.warm.warm_up`, so that no worker loads the compiled kernels or builds the
-exact-clearance index again — and build the planner once each in the runner's
-initializer). A worker process that dies (a crash in compiled code, the
-out-of-memory killer, a signal) breaks the pool; the plan is then abandoned with a
-:class:`WorkerDiedError` that names the entry point that worker was planning (the
-runner tells the dead worker from the others by its exit code; when that cannot be
-decided, every entry point in flight is named).
+exact-clearance index again — and build each planner on their first job of it (the
+plan's settings travel with its jobs, so a warm :class:`PlanningPool` serves many plans).
+A worker process that dies (a crash in compiled code, the out-of-memory killer, a signal)
+ends the plan with a :class:`WorkerDiedError` that names the entry point that worker was
+planning (the runner hands each worker one job at a time, so it knows); Ctrl-C or an error
+terminates the workers at once.
 """
 
 from __future__ import annotations
