@@ -52,8 +52,8 @@ CLI = textwrap.dedent('''
     plan_entry_area = pipeline.plan_entry_area
     def recorded(*args, **kwargs):
         plan = plan_entry_area(*args, **kwargs)
-        rows = [{"entry_index": c.entry_index, "ok": True, "timing_s": c.timing_s, "metrics": c.metrics}
-                for c in plan.candidates]
+        rows = [{"entry_index": c.entry_index, "ok": True, "timing_s": c.timing_s, "metrics": c.metrics,
+                 "attempt": c.info.get("attempt")} for c in plan.candidates]
         rows += [{"entry_index": f.entry_index, "ok": False, "timing_s": f.timing_s} for f in plan.failures]
         with open(os.environ["SPEED_POINTS"], "w") as fh:
             json.dump(rows, fh)
@@ -109,7 +109,7 @@ def run_area(src: str, query: dict, out_dir: Path) -> dict:
         metrics = {k: row["metrics"][k] for k in ("cost", "d_min_mm", "normalized_length_pct")} if row["ok"] else {}
         points.append({"entry_index": row["entry_index"], "ok": row["ok"], **metrics,
                        "seconds": row["timing_s"].get("total"), "cpu": row["timing_s"].get("cpu_total"),
-                       "first_verified": row["timing_s"].get("first_verified")})
+                       "first_verified": row["timing_s"].get("first_verified"), "attempt": row.get("attempt")})
     return {"wall_s": wall, "main_mb": main, "workers_mb": workers, "points": points,
             "plan_seconds": plan["timing_s"]["total"]}
 
@@ -257,6 +257,9 @@ def summarise(res: dict) -> dict:
                 "area_wall_L1_s": areas.get("L1-caudate-head", {}).get("wall_s"),
                 "entry_point_seconds_median": _med(p["seconds"] for p in pts),
                 "entry_point_cpu_median": _med(p["cpu"] for p in pts),
+                "full_first_verified_median_s": _med(p.get("first_verified") for p in pts),
+                "full_first_verified_curved_median_s": _med(p.get("first_verified") for p in pts
+                                                            if p.get("attempt") not in (None, "straight chord")),
                 "worker_uss_mb_max": max(w[0] for w in workers) if workers else None,
                 "worker_pss_mb_max": max(w[1] for w in workers) if workers else None,
                 "worker_pss_mb_median": _med(w[1] for w in workers),
@@ -295,6 +298,9 @@ def markdown(s: dict) -> str:
             ("… query L1 (the README's demo), wall s", "area_wall_L1_s"),
             ("per entry point, seconds in the worker (median)", "entry_point_seconds_median"),
             ("per entry point, CPU s (median; where recorded)", "entry_point_cpu_median"),
+            ("full planning: first verified path in hand, s (median per entry point)",
+             "full_first_verified_median_s"),
+            ("… entry points whose path is not the chord", "full_first_verified_curved_median_s"),
             ("first raw path, single entry points, s (median)", "first_raw_path_median_s"),
             ("first verified path, s (median)", "first_verified_median_s"),
             ("first verified path, chord blocked, s (median)", "first_verified_hard_median_s"),
