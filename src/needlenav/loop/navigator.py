@@ -42,6 +42,7 @@ from .controller import (
     OffsetSchedule,
     PathController,
     RollRate,
+    curvature_of_offsets,
     kappa_max,
     pose_from_estimate,
 )
@@ -178,8 +179,11 @@ class Navigator:
                 r = int(np.argmin(lengths))
                 lead = float(np.max(lengths) - np.min(lengths))
                 L = self.controller.gains.natural_length(kappa_max(LOOP_NEEDLE.k))
+                # the needle's curvature now (the offsets just commanded) and how fast the slew limit lets it change
+                curv = curvature_of_offsets(*self.controller.delta, pose, LOOP_NEEDLE.eps)
+                curv_rate = k_hat * self.controller.gains.max_offset_rate_mm_s / self.settings.speed_mm_s
                 event = self.policy.consider(t, depth_now, pose, self.path, float(ctl.pos_std_mm[r]), L,
-                                             kappa_max(k_hat), lead)
+                                             kappa_max(k_hat), lead, curv, curv_rate)
                 if event is not None:
                     self.events.append(event)
                     if event.ok:

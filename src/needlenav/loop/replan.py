@@ -11,15 +11,29 @@ target normal to the path's end tangent) or has gone 1.5 x the remaining path le
 Extrapolating with the *current* curvature alone (a circle) would call every
 correcting manoeuvre an error; the closed loop's own prediction asks the right question:
 can the law still bring the needle onto the target from here, within what the needle can
-do?
+do? What the needle can do includes how fast its curvature can change: the navigator
+passes the curvature of the offsets just commanded and the slew limit's rate
+(k_hat x 5 mm/s / 1 mm/s = 4.6e-3 mm^-1 per mm), and the predicted curvature follows the
+law's at most that fast — the junction of a two-arc path, where the path's curvature
+reverses, is then predicted with the heading error the needle really builds up there
+(the law alone changes its curvature at once).
 
 Triggers (either):
 
 * predicted terminal error ``|P_end - target| > error_threshold_mm`` (1.5 mm);
 * predicted clearance margin ahead: the exact surface clearance (CONTRACTS §2,
-  :meth:`Scene.surface_clearance`) along the next ``lookahead_mm`` (20 mm) of the prediction
-  below the margin m = ``margin_sigmas`` x pos_std + ``margin_floor_mm`` (2 sigma + 0.25 mm;
-  pos_std = the estimate's sqrt(trace P_pos) of the rear segment).
+  :meth:`Scene.surface_clearance`) of the needle the prediction sweeps, over its first
+  ``lookahead_mm`` (default: all of it, to the target), below the margin
+  m = ``margin_sigmas`` x pos_std + ``margin_floor_mm`` (2 sigma + 0.25 mm; pos_std = the
+  estimate's sqrt(trace P_pos) of the rear segment, from the EKF's covariance). The needle
+  there is the predicted rear track *and* the leading tip's trace, ``lead`` = max l_i -
+  min l_i ahead of X_r on the arc of the predicted curvature (p + lead t + lead^2/2 c): the
+  rear track alone stops ``lead`` short of the target plane, so a narrow passage in the last
+  ``lead`` mm before the target was never looked at (measured: R4-amygdala tilt 12, the
+  plan's 0.22 mm passage 5 mm before the target, touched with no replan). The whole
+  remaining prediction, not its next 20 mm: a narrow passage of the path is known as soon as
+  the needle starts, and the needle's reach only shrinks as it advances (late replans fail
+  as "unreachable from this pose"), so the earliest replan has the most room.
 
 and at most one replan per ``min_interval_mm`` (10 mm) of insertion; none when less than
 ``min_remaining_mm`` (10 mm) of path remains (too short to correct anything).
@@ -35,8 +49,25 @@ with the clearance margin m: the path is planned for a needle of radius r_n + m 
 verified path keeps m from every obstacle). A target (or a tip) closer than m to an
 obstacle cannot be planned with that radius; the planner is then run with the true radius and its
 search margin raised to max(1 mm, m) (the margin then holds away from the target's
-ramp). A failed replan is not an error: it is recorded (``ok`` false, the reason) and the
-old path is kept. The replan's seed is a child of the run's seed and the replan's index.
+ramp). The replan's curvature limit is what the needle as estimated can follow with the
+margin the loop asks of a plan (CONTRACTS §6: 0.8 k 20 mm): min(the plan's k_max,
+``curvature_fraction`` x k_hat x 20 mm) — a path that needs the needle's whole authority
+leaves nothing for the feedback (the true k is off by up to +-20 %).
+
+Adopting it (``compare``): the new path is followed only when the closed loop is predicted
+to do better on it than on the current path from the switch pose on — less of the margin m
+violated along the whole remaining prediction (differences below pos_std do not count),
+then a smaller predicted terminal error; otherwise the replan is recorded as not ``ok``
+with both predictions in its reason and the current path is kept. A planner's verified
+path is not necessarily one the needle can follow (a curvature reversal it cannot slew
+through in time).
+
+The scene and the planner's compiled kernels are warmed (:func:`needlenav.planning.warm.warm_up`,
+milliseconds after the first time in a process) when the policy is made, outside every
+replan's clock: no replan pays kernel loading. A replan's ``ms`` is the whole decision (planning
+and the comparison). A failed replan is not an error: it is recorded (``ok`` false, the
+reason) and the old path is kept. The replan's seed is a child of the run's seed and the
+replan's index.
 """
 
 from __future__ import annotations
@@ -67,10 +98,12 @@ class ReplanSettings:
     min_interval_mm: float = 10.0
     min_remaining_mm: float = 10.0
     latency_mm: float = 1.0
-    lookahead_mm: float = 20.0
+    lookahead_mm: float = math.inf
     margin_sigmas: float = 2.0
     margin_floor_mm: float = 0.25
     step_mm: float = 0.5
+    curvature_fraction: float = 0.8
+    compare: bool = True
     params: PoseParams = field(default_factory=lambda: REPLAN_PARAMS)
 
 
@@ -80,20 +113,28 @@ class Prediction:
     headings: np.ndarray      # ndarray(P, 3)
     s: np.ndarray             # ndarray(P) arc length from the current pose (mm)
     terminal_error_mm: float
+    curvatures: np.ndarray    # ndarray(P, 3) the needle's predicted curvature (mm^-1)
 
 
 def predict(pose: ControlPose, path: ReferencePath, length_mm: float, kmax: float, step_mm: float = 0.5,
-            lead_mm: float = 0.0) -> Prediction:
+            lead_mm: float = 0.0, curvature: np.ndarray | None = None,
+            curvature_rate: float | None = None) -> Prediction:
     """The closed loop's prediction (module docstring) from ``pose`` on ``path``.
 
     ``lead_mm``: how far the leading tip is ahead of X_r along the centre line; the
     prediction stops when the point that far ahead on the current heading crosses the
-    target plane (the stopping rule's point)."""
+    target plane (the stopping rule's point). ``curvature`` ndarray(3) (the needle's
+    curvature now, world mm^-1) and ``curvature_rate`` (mm^-1 per mm of insertion, the
+    actuators' slew limit through the model): the predicted needle's curvature then follows
+    the law's at most that fast instead of at once — a path whose curvature jumps (the
+    junction of two arcs) is predicted as the needle will follow it."""
     p, t = pose.position.copy(), pose.heading.copy()
     target, n = path.target, path.end_tangent
     remaining = max(path.length - path.project(p).s, 0.0)
     limit = 1.5 * remaining + 5.0
-    pts, hds, ss = [p.copy()], [t.copy()], [0.0]
+    slewed = curvature is not None and curvature_rate is not None
+    k_now = np.asarray(curvature, float).copy() if slewed else np.zeros(3)
+    pts, hds, ss, ks = [p.copy()], [t.copy()], [0.0], []
     s = 0.0
 
     def rate(p, t):
@@ -101,11 +142,20 @@ def predict(pose: ControlPose, path: ReferencePath, length_mm: float, kmax: floa
         return desired_curvature(P, path.project(p), length_mm, kmax)
 
     while s < limit and (p + lead_mm * t - target) @ n < 0:
-        c = rate(p, t)
+        if slewed:
+            d = rate(p, t) - k_now
+            dn = float(np.linalg.norm(d))
+            cap = curvature_rate * step_mm
+            k_now = k_now + (d if dn <= cap else d * (cap / dn))
+            k_now = k_now - (k_now @ t) * t
+            c = cm = k_now
+        else:
+            c = k_now = rate(p, t)
         pm = p + 0.5 * step_mm * t
         tm = t + 0.5 * step_mm * c
         tm /= np.linalg.norm(tm)
-        cm = rate(pm, tm)
+        if not slewed:
+            cm = rate(pm, tm)
         p = p + step_mm * tm
         t = t + step_mm * cm
         t /= np.linalg.norm(t)
@@ -113,13 +163,16 @@ def predict(pose: ControlPose, path: ReferencePath, length_mm: float, kmax: floa
         pts.append(p.copy())
         hds.append(t.copy())
         ss.append(s)
+        ks.append(k_now.copy())
+    ks.append(k_now.copy())   # ks[j]: the curvature the needle leaves point j with (the last: as it arrives)
     end = pts[-1] + lead_mm * hds[-1]
     if len(pts) >= 2:   # the crossing of the target plane, linear between the last two steps
         prev = pts[-2] + lead_mm * hds[-2]
         a, b = float((prev - target) @ n), float((end - target) @ n)
         if a < 0 <= b:
             end = prev + (a / (a - b)) * (end - prev)
-    return Prediction(np.array(pts), np.array(hds), np.array(ss), float(np.linalg.norm(end - target)))
+    return Prediction(np.array(pts), np.array(hds), np.array(ss), float(np.linalg.norm(end - target)),
+                      np.array(ks))
 
 
 def _frame(t: np.ndarray) -> np.ndarray:
@@ -167,6 +220,10 @@ class ReplanPolicy:
 
     def __init__(self, scene, target: np.ndarray, kmax_per_mm: float, radius_mm: float, seed: int,
                  settings: ReplanSettings = ReplanSettings()):
+        if scene is not None:  # milliseconds once the kernels are loaded and the scene's index built
+            from ..planning.warm import warm_up
+
+            warm_up(scene)
         self.scene = scene
         self.target = np.asarray(target, float)
         self.kmax = float(kmax_per_mm)
@@ -182,8 +239,12 @@ class ReplanPolicy:
         return self.settings.margin_sigmas * sd + self.settings.margin_floor_mm
 
     def consider(self, t: float, depth: float, pose: ControlPose, path: ReferencePath, pos_std_mm: float,
-                 length_mm: float, kmax: float, lead_mm: float) -> ReplanEvent | None:
-        """A :class:`ReplanEvent` when the triggers fire (module docstring), else None."""
+                 length_mm: float, kmax: float, lead_mm: float, curvature: np.ndarray | None = None,
+                 curvature_rate: float | None = None) -> ReplanEvent | None:
+        """A :class:`ReplanEvent` when the triggers fire (module docstring), else None.
+
+        ``curvature``, ``curvature_rate``: the needle's curvature now and its slew limit
+        (:func:`predict`); None: the prediction's curvature changes at once."""
         st = self.settings
         if depth - self.last_check < st.check_every_mm or depth - self.last_replan < st.min_interval_mm:
             return None
@@ -191,14 +252,13 @@ class ReplanPolicy:
         proj = path.project(pose.position)
         if path.length - proj.s < st.min_remaining_mm:
             return None
-        pred = predict(pose, path, length_mm, kmax, st.step_mm, lead_mm)
+        pred = predict(pose, path, length_mm, kmax, st.step_mm, lead_mm, curvature, curvature_rate)
         m = self.margin(pos_std_mm)
         trigger = ""
         if pred.terminal_error_mm > st.error_threshold_mm:
             trigger = f"predicted terminal error {pred.terminal_error_mm:.2f} mm > {st.error_threshold_mm:g} mm"
         else:
-            ahead = pred.points[pred.s <= st.lookahead_mm]
-            clear = float(np.min(self.scene.surface_clearance(ahead, self.radius))) if len(ahead) else math.inf
+            clear = self._clearance(pred, lead_mm, st.lookahead_mm)
             if clear < m:
                 trigger = f"predicted clearance {clear:.2f} mm < margin {m:.2f} mm"
         if not trigger:
@@ -207,11 +267,49 @@ class ReplanPolicy:
         i = int(np.searchsorted(pred.s, st.latency_mm))
         i = min(i, len(pred.s) - 1)
         tip, heading = pred.points[i], pred.headings[i]
-        event = self._plan(t, depth, tip, heading, m, trigger, pred.terminal_error_mm)
+        kmax_plan = min(self.kmax, st.curvature_fraction * float(kmax))
+        t0 = time.perf_counter()
+        event = self._plan(t, depth, tip, heading, m, trigger, pred.terminal_error_mm, kmax_plan)
+        if event.ok and st.compare:
+            event = self._compare(event, pred, i, pose, length_mm, kmax, lead_mm, curvature_rate, m, t0)
         self.count += 1
         return event
 
-    def _plan(self, t, depth, tip, heading, m, trigger, err) -> ReplanEvent:
+    def _clearance(self, pred: Prediction, lead_mm: float, within_mm: float = math.inf) -> float:
+        """The exact surface clearance (mm) of the needle a prediction sweeps over its first
+        ``within_mm``: the rear track and the leading tip's trace, ``lead_mm`` ahead of it on
+        the arc of the predicted curvature (p + l t + l^2/2 c)."""
+        near = pred.s <= within_mm
+        if not near.any():
+            return math.inf
+        tips = pred.points[near] + lead_mm * pred.headings[near] + 0.5 * lead_mm ** 2 * pred.curvatures[near]
+        ahead = np.concatenate([pred.points[near], tips])
+        return float(np.min(self.scene.surface_clearance(ahead, self.radius)))
+
+    def _compare(self, event: ReplanEvent, old: Prediction, i: int, pose: ControlPose, length_mm: float,
+                 kmax: float, lead_mm: float, curvature_rate: float | None, m: float, t0: float) -> ReplanEvent:
+        """Follow the new path only when the closed loop is predicted to do better on it
+        than on the current one, from the switch pose on: less of the margin m violated
+        (clearance of the whole remaining prediction), then a smaller terminal error."""
+        new_path = ReferencePath.from_candidate(event.points, event.curve)
+        start = dataclasses.replace(pose, position=old.points[i], motion=old.headings[i],
+                                    rotation=_frame(old.headings[i]), twist_curvature=None)
+        k0 = old.curvatures[i] if curvature_rate is not None else None
+        new = predict(start, new_path, length_mm, kmax, self.settings.step_mm, lead_mm, k0, curvature_rate)
+        rest = dataclasses.replace(old, points=old.points[i:], headings=old.headings[i:], s=old.s[i:] - old.s[i],
+                                   curvatures=old.curvatures[i:])
+        v_old = max(0.0, m - self._clearance(rest, lead_mm))
+        v_new = max(0.0, m - self._clearance(new, lead_mm))
+        tol = 0.5 * (m - self.settings.margin_floor_mm)   # pos_std: differences the estimate cannot tell apart
+        better = v_new < v_old - tol or (v_new <= v_old + tol and new.terminal_error_mm < old.terminal_error_mm)
+        ms = 1000.0 * (time.perf_counter() - t0)   # the whole decision: the replan and the comparison
+        if better:
+            return dataclasses.replace(event, ms=ms)
+        why = (f"kept the current path: on the new one the loop is predicted to end {new.terminal_error_mm:.2f} mm "
+               f"off (now {old.terminal_error_mm:.2f}) with {v_new:.2f} mm of the margin violated (now {v_old:.2f})")
+        return dataclasses.replace(event, ms=ms, ok=False, reason=why, points=None, curve=None, length_mm=None)
+
+    def _plan(self, t, depth, tip, heading, m, trigger, err, kmax_plan) -> ReplanEvent:
         from ..planning.from_pose import solve_pose
 
         seed = int(np.random.SeedSequence([self.seed, 0x4E9, self.count]).generate_state(1)[0])
@@ -220,14 +318,14 @@ class ReplanPolicy:
         length = None
         try:
             try:
-                needle = NeedleSpec(kmax_per_mm=self.kmax, diameter_mm=2.0 * (self.radius + m))
+                needle = NeedleSpec(kmax_per_mm=kmax_plan, diameter_mm=2.0 * (self.radius + m))
                 res = solve_pose(self.scene, tip, heading, self.target, needle, params=self.settings.params,
                                  seed=seed)
                 retry = res.info.get("failure_kind") == "bad tip"
             except BadInputError:
                 retry = True
             if retry:   # the target (or the tip) closer than m to an obstacle: the true radius, margin in the search
-                needle = NeedleSpec(kmax_per_mm=self.kmax, diameter_mm=2.0 * self.radius)
+                needle = NeedleSpec(kmax_per_mm=kmax_plan, diameter_mm=2.0 * self.radius)
                 params = dataclasses.replace(self.settings.params, search_margin_mm=max(1.0, m))
                 res = solve_pose(self.scene, tip, heading, self.target, needle, params=params, seed=seed)
             plan = res.plan
