@@ -9,7 +9,7 @@ machine in the same run, so the load of a shared machine falls on both alike.
 
 1. **Entry areas**: ``needlenav plan --scene mni --workers 2`` on each demo query (20 entry
    points, scene cached): wall seconds of the command; the memory of the main process and
-   of each worker sampled every 20 ms (USS, PSS — shared pages counted once, split between
+   of each worker sampled every 0.25 s (USS, PSS — shared pages counted once, split between
    the processes that share them — and RSS, MB; the peak of each); per entry point its
    planning seconds in the worker (``timing_s.total``) and CPU seconds where the variant
    records them (``cpu_total``).
@@ -94,10 +94,13 @@ def run_area(src: str, query: dict, out_dir: Path) -> dict:
     proc = psutil.Popen(cmd, env=dict(_env(src), SPEED_POINTS=str(side)), stdout=subprocess.DEVNULL,
                         stderr=subprocess.PIPE)
     peak: dict[int, list] = {}
-    while proc.poll() is None:
+    while proc.poll() is None:  # reading smaps costs CPU: a sample every 0.25 s, not more
         for pid, m in _memory(proc).items():
             peak[pid] = [max(a, b) for a, b in zip(peak.get(pid, (0, 0, 0)), m)]
-        time.sleep(0.02)
+        try:
+            proc.wait(timeout=0.25)  # returns at the exit, so the wall time is not rounded up
+        except psutil.TimeoutExpired:
+            pass
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 3):
         raise RuntimeError(f"plan failed ({proc.returncode}): {proc.stderr.read().decode()[-2000:]}")
