@@ -59,7 +59,9 @@ def one_run(after_s: float, max_entries: int = 20, timeout_s: float = 600.0) -> 
         out_dir = Path(tmp, "plan")
         cmd = [sys.executable, "-c", "import sys; from needlenav.cli import main; sys.exit(main())",
                *COMMAND, "--max-entries", str(max_entries), "--out", str(out_dir)]
-        proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # SIGINT back to its default in the child: started from a background shell it would be ignored
+        proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             deadline = time.monotonic() + timeout_s
             while len(_children(proc.pid)) < 2:

@@ -77,6 +77,13 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, so that Python turns it into
+    KeyboardInterrupt — a process started in the background by a non-interactive shell (as a
+    CI runner may start the tests) inherits SIGINT ignored, and would never see the key press."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for(condition, timeout_s: float, what: str, proc: subprocess.Popen):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -115,6 +122,7 @@ def test_sigint_to_the_group_ends_the_parent_and_every_worker_at_once(tmp_path, 
     marks = tmp_path / "marks"
     marks.mkdir()
     proc = subprocess.Popen([sys.executable, str(script), mode, method, str(marks)], start_new_session=True,
+                            preexec_fn=_default_sigint,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     running = _wait_for(lambda: len(list(marks.iterdir())) >= 2 and list(marks.iterdir()), 60,
                         "two jobs to start", proc)
@@ -133,7 +141,8 @@ def test_ctrl_c_during_needlenav_plan_exits_130_quickly_with_nothing_written(tmp
     cmd = [sys.executable, "-c", "import sys; from needlenav.cli import main; sys.exit(main())",
            "plan", "--scene", "mni", "--entry", "-41,8,62", "--target", "-13,14,9", "--workers", "2",
            "--out", str(out_dir)]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_default_sigint, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE,
                             text=True)
     # the scene loads (cached after the first run; built in minutes before) before the workers fork
     pids = _wait_for(lambda: len(_children(proc.pid)) >= 2 and _children(proc.pid), 600,
