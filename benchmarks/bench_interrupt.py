@@ -29,28 +29,25 @@ import tempfile
 import time
 from pathlib import Path
 
+import psutil
+
 COMMAND = ["plan", "--scene", "mni", "--entry", "-41,8,62", "--target", "-13,14,9", "--workers", "2",
            "--entry-radius", "10"]
 
 
-def _start_time(pid: int) -> str | None:
+def _start_time(pid: int) -> float | None:
+    """The process's creation time (tells it from a later process given the same pid); None when gone."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
-    except OSError:
+        return psutil.Process(pid).create_time()
+    except psutil.NoSuchProcess:
         return None
 
 
 def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(entry.name))
-    return out
+    try:
+        return [c.pid for c in psutil.Process(pid).children()]
+    except psutil.NoSuchProcess:
+        return []
 
 
 def one_run(after_s: float, max_entries: int = 20, timeout_s: float = 600.0) -> dict:
