@@ -113,19 +113,7 @@ class ReferencePath:
         """The closest point of ``q`` ndarray(3) on the path (module docstring)."""
         q = np.asarray(q, dtype=float)
         end_off = float((q - self.points[-1]) @ self.tangents[-1])
-        _, idx = self.tree.query(q, k=min(4, len(self.s)))
-        best = None
-        for i in np.atleast_1d(idx):
-            for j in (int(i) - 1, int(i)):
-                if j < 0 or j + 1 >= len(self.s):
-                    continue
-                a, b = self.points[j], self.points[j + 1]
-                ab = b - a
-                f = float(np.clip((q - a) @ ab / max(ab @ ab, 1e-18), 0.0, 1.0))
-                d = float(np.linalg.norm(a + f * ab - q))
-                if best is None or d < best[0]:
-                    best = (d, j, f)
-        d, j, f = best
+        _, j, f = self._closest(q)
         if j + 1 == len(self.s) - 1 and f >= 1.0 and end_off > 0:
             t = self.tangents[-1]
             return Projection(self.length + end_off, self.points[-1] + end_off * t, t, np.zeros(3), True)
@@ -140,17 +128,22 @@ class ReferencePath:
         """Distance (mm) of points ndarray(..., 3) to the path's polyline (ends not extended)."""
         q = np.asarray(q, dtype=float)
         flat = q.reshape(-1, 3)
-        out = np.empty(len(flat))
-        for n, x in enumerate(flat):
-            _, idx = self.tree.query(x, k=min(4, len(self.s)))
-            best = np.inf
-            for i in np.atleast_1d(idx):
-                for j in (int(i) - 1, int(i)):
-                    if j < 0 or j + 1 >= len(self.s):
-                        continue
-                    a, b = self.points[j], self.points[j + 1]
-                    ab = b - a
-                    f = float(np.clip((x - a) @ ab / max(ab @ ab, 1e-18), 0.0, 1.0))
-                    best = min(best, float(np.linalg.norm(a + f * ab - x)))
-            out[n] = best
-        return out.reshape(q.shape[:-1])
+        return np.array([self._closest(x)[0] for x in flat]).reshape(q.shape[:-1])
+
+    def _closest(self, q: np.ndarray) -> tuple[float, int, float]:
+        """(distance, segment j, fraction f): the closest point a_j + f (a_{j+1} - a_j) of the
+        polyline to ``q`` ndarray(3), among the segments at the 4 nearest vertices (the first
+        on ties)."""
+        _, idx = self.tree.query(q, k=min(4, len(self.s)))
+        best = None
+        for i in np.atleast_1d(idx):
+            for j in (int(i) - 1, int(i)):
+                if j < 0 or j + 1 >= len(self.s):
+                    continue
+                a, b = self.points[j], self.points[j + 1]
+                ab = b - a
+                f = float(np.clip((q - a) @ ab / max(ab @ ab, 1e-18), 0.0, 1.0))
+                d = float(np.linalg.norm(a + f * ab - q))
+                if best is None or d < best[0]:
+                    best = (d, j, f)
+        return best
