@@ -333,13 +333,19 @@ class KSVPlanner:
             result.info["earlier_attempts"] = reasons
         return result
 
+    def _verified_points(self, problem: PlanningProblem, curve) -> np.ndarray | None:
+        """The curve's output points (``output_spacing_mm`` apart, ends exactly EP and TP) when
+        they pass :func:`..verify.verify_path`, else None."""
+        points = curve.resample(self.params.output_spacing_mm)
+        points[0], points[-1] = problem.entry, problem.target
+        return points if verify_path(problem, points, curve).ok else None
+
     def straight_chord(self, problem: PlanningProblem) -> PathResult | None:
         """The segment EP -> TP as a degree-1 NURBS (curvature exactly 0) when it verifies, else None."""
         entry, target = np.asarray(problem.entry, float), np.asarray(problem.target, float)
         curve = NurbsCurve.clamped(np.stack([entry, target]), degree=1)
-        points = curve.resample(self.params.output_spacing_mm)
-        points[0], points[-1] = entry, target
-        if not verify_path(problem, points, curve).ok:
+        points = self._verified_points(problem, curve)
+        if points is None:
             return None
         m = path_metrics(problem, points, curve, self.params.cost)
         return PathResult(points=points, curve=curve, timing_s={},
@@ -383,10 +389,8 @@ class KSVPlanner:
             n_feasible += bool(res.curves)
             streak = 0 if res.curves else streak + 1
             for curve in res.curves:
-                points = curve.resample(p.output_spacing_mm)
-                points[0], points[-1] = problem.entry, problem.target
-                ok, _ = verify_path(problem, points, curve)
-                if not ok:
+                points = self._verified_points(problem, curve)
+                if points is None:
                     n_rejected += 1
                     continue
                 timing.setdefault("first_verified", time.perf_counter() - t_start)
@@ -412,9 +416,8 @@ class KSVPlanner:
         p = self.params
         for ctrl, weights in raws:
             curve = NurbsCurve.clamped(ctrl, weights, degree=3)
-            points = curve.resample(p.output_spacing_mm)
-            points[0], points[-1] = problem.entry, problem.target
-            if verify_path(problem, points, curve).ok:
+            points = self._verified_points(problem, curve)
+            if points is not None:
                 timing.setdefault("first_verified", time.perf_counter() - t_start)
                 m = path_metrics(problem, points, curve, p.cost)
                 return PathResult(points=points, curve=curve, timing_s={},
