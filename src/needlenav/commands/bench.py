@@ -37,12 +37,7 @@ def register(subparsers) -> None:
     pl.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun on it resumes)")
     pl.add_argument("--quick", action="store_true",
                     help="3 entry areas x 5 entry points, OMPL at 1 s; Tables 3.2/3.3 left to the full run")
-    pl.add_argument("--backend", choices=("serial", "process", "dask"), default="process",
-                    help="where jobs run (default: process)")
-    pl.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="Dask scheduler address (with --backend dask; default: a LocalCluster)")
-    pl.add_argument("--workers", type=int, default=None, metavar="N",
-                    help="worker processes for process/dask LocalCluster (default: min(2, cores))")
+    _add_backend_options(pl)
     pl.add_argument("--max-entries", type=int, default=None, metavar="N",
                     help="entry points per entry area (default: 20, --quick 5)")
     pl.add_argument("--ompl-budget", type=float, default=None, metavar="S",
@@ -69,16 +64,21 @@ def register(subparsers) -> None:
     lp.add_argument("--out", required=True, metavar="DIR", help="output folder (a rerun on it resumes)")
     lp.add_argument("--quick", action="store_true",
                     help="2 queries (L1, L3) x tilts 0 and 12 deg x 1 seed (default: 10 queries x 2 tilts x 3 seeds)")
-    lp.add_argument("--backend", choices=("serial", "process", "dask"), default="process",
-                    help="where jobs run (default: process)")
-    lp.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="Dask scheduler address (with --backend dask; default: a LocalCluster)")
-    lp.add_argument("--workers", type=int, default=None, metavar="N",
-                    help="worker processes for process/dask LocalCluster (default: min(2, cores))")
+    _add_backend_options(lp)
     lp.set_defaults(func=_loop)
 
     p.set_defaults(func=lambda args: _missing(p))
 
+
+
+def _add_backend_options(parser) -> None:
+    """--backend, --scheduler, --workers: where a benchmark's jobs run (jobs.runner)."""
+    parser.add_argument("--backend", choices=("serial", "process", "dask"), default="process",
+                        help="where jobs run (default: process)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="Dask scheduler address (with --backend dask; default: a LocalCluster)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes for process/dask LocalCluster (default: min(2, cores))")
 
 def _missing(parser) -> int:
     parser.print_help(sys.stderr)
