@@ -102,7 +102,8 @@ def test_commands_are_a_function_of_the_log_and_the_plan(loop_dir, plan_dir, sce
     for i in range(4):
         assert np.allclose(L[:, i], rec[f"l{i + 1}"], rtol=0, atol=1e-8)
     for i, a in enumerate("xyz"):
-        assert np.allclose(K[:, i], rec[f"kappa_{a}"], rtol=0, atol=1e-12, equal_nan=True)
+        # commands.csv keeps 10 significant digits
+        assert np.allclose(K[:, i], rec[f"kappa_{a}"], rtol=1e-9, atol=1e-15, equal_nan=True)
 
 
 def test_same_seed_same_outputs(loop_dir, plan_dir, scene_files, tmp_path):

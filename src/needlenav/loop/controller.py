@@ -108,6 +108,7 @@ from ..estimation.needles.pbn4.simulate import lengths_from_offsets
 from ..geometry.frames import apply_inverse_transform, apply_transform
 from ..geometry.rotations import quaternion_to_matrix, rot_x, rot_y, rot_z
 from .path import Projection, ReferencePath
+from .predictive import HorizonSettings, HorizonSolver, HorizonState
 
 #: the closed loop's needle (CONTRACTS §6)
 K_NEEDLE = 9.25e-4          # mm^-2, Table 4.1's largest
@@ -150,6 +151,9 @@ class ControlPose:
     lead_tip: np.ndarray
     motion: np.ndarray | None = None
     twist_curvature: np.ndarray | None = None
+    rear_untwisted: np.ndarray | None = None
+    front_twist: float = 0.0
+    twist_gain: float = 1.0
 
     @property
     def heading(self) -> np.ndarray:
@@ -204,20 +208,24 @@ def pose_from_estimate(position: np.ndarray, quaternion: np.ndarray, roll_deg: n
         R_r = R_u @ R_arc.T
     th, ps = _angles(R_r)
     Rx = rot_x(phi)
-    p_world = apply_inverse_transform(M, Rx @ (p_u - R_r @ p_arc))
+    p_r_u = p_u - R_r @ p_arc
+    p_world = apply_inverse_transform(M, Rx @ p_r_u)
     R_world = Rm.T @ Rx @ R_r
     motion = twist = None
     if use_roll and roll_rate != 0.0:
         ex = np.array([1.0, 0.0, 0.0])
-        p_r_u = p_u - R_r @ p_arc
         v = Rm.T @ (Rx @ (R_r[:, 0] + roll_rate * np.cross(ex, p_r_u)))
         motion = v / np.linalg.norm(v)
         w = (roll_rate * (2.0 * np.cross(ex, R_r[:, 0]) + roll_rate * np.cross(ex, np.cross(ex, p_r_u)))
              + roll_accel * np.cross(ex, p_r_u))
         twist = Rm.T @ (Rx @ w)
+    front = 0.0
+    if use_roll and math.isfinite(float(roll_deg[lead])):
+        front = math.radians(float(roll_deg[lead]))
     return ControlPose(position=p_world, rotation=R_world, theta=th, psi=ps, k=float(k),
                        lead_tip=np.asarray(position[lead], dtype=float).copy(), motion=motion,
-                       twist_curvature=twist)
+                       twist_curvature=twist, rear_untwisted=np.array([*p_r_u, th, ps]), front_twist=front,
+                       twist_gain=1.0 if use_roll else 0.0)
 
 
 def desired_curvature(pose: ControlPose, proj: Projection, length_mm: float, kmax: float) -> np.ndarray:
@@ -276,12 +284,20 @@ class PathController:
     """
 
     def __init__(self, eps: float, k_nominal: float = K_NEEDLE, gains: Gains = Gains(),
-                 max_offset_mm: float = MAX_OFFSET_MM):
+                 max_offset_mm: float = MAX_OFFSET_MM, insertion_frame: np.ndarray | None = None,
+                 horizon: HorizonSettings | None = None, speed_mm_s: float = CRUISE_MM_S):
         self.eps = float(eps)
         self.k_nominal = float(k_nominal)
         self.gains = gains
         self.max_offset_mm = float(max_offset_mm)
         self.delta = (0.0, 0.0)
+        self.M = None if insertion_frame is None else np.asarray(insertion_frame, float)
+        self.speed = float(speed_mm_s)
+        self.solver = None
+        if horizon is not None and self.M is not None:
+            self.solver = HorizonSolver(self.eps, self.max_offset_mm, gains.max_offset_rate_mm_s / self.speed, horizon)
+        self._knots = None
+        self._local: dict = {}
 
     def _slew(self, dv: float, dh: float, dt: float) -> tuple[float, float]:
         lim = self.max_offset_mm
@@ -289,6 +305,34 @@ class PathController:
         step = self.gains.max_offset_rate_mm_s * dt
         pv, ph = self.delta
         return pv + float(np.clip(dv - pv, -step, step)), ph + float(np.clip(dh - ph, -step, step))
+
+    def _in_insertion_frame(self, path: ReferencePath) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = id(path)
+        if key not in self._local:
+            R, o = self.M[:3, :3], self.M[:3, 3]
+            self._local = {key: (np.ascontiguousarray(path.points @ R.T + o), path.target @ R.T + o,
+                                 R @ path.end_tangent, path)}
+        pts, target, t_end, _ = self._local[key]
+        return pts, target, t_end
+
+    def _predictive(self, pose: ControlPose, path: ReferencePath, law: tuple[float, float],
+                    dt: float) -> tuple[float, float]:
+        """The offsets the receding-horizon solve (:mod:`.predictive`) asks for at the next row."""
+        pts, target, t_end = self._in_insertion_frame(path)
+        lead = path.project(pose.lead_tip)
+        j0 = int(np.clip(np.searchsorted(path.s, lead.s) - 1, 0, len(path.s) - 2))
+        u0 = self.delta
+        st = HorizonState(rear=pose.rear_untwisted, command=u0, front_lead_mm=max(abs(u0[0]), abs(u0[1])),
+                          front_twist=pose.front_twist, k=pose.k, twist_gain=pose.twist_gain)
+        starts = [np.tile(np.array(law, float), (len(self.solver.at), 1))]
+        if self._knots is not None:
+            starts.insert(0, self._knots)
+        steps = self.solver.steps_for(path.length - lead.s)
+        knots, _ = self.solver.solve(st, starts, pts, j0, target, t_end, steps)
+        self._knots = knots
+        from .predictive import _profile
+
+        return _profile(self.speed * dt, float(u0[0]), float(u0[1]), knots, self.solver.at)
 
     def hold(self, depth_next: float) -> Command:
         dv, dh = self.delta
@@ -302,6 +346,9 @@ class PathController:
         proj = path.project(pose.position)
         c = desired_curvature(pose, proj, self.gains.natural_length(kappa_max(self.k_nominal)), kmax)
         dv, dh = offsets_for_curvature(c, pose, self.eps)
+        if self.solver is not None and pose.rear_untwisted is not None:
+            dv, dh = self._predictive(pose, path, (dv, dh), dt)
+            c = curvature_of_offsets(dv, dh, pose, self.eps)
         dv, dh = self._slew(dv, dh, dt)
         self.delta = (dv, dh)
         lengths = lengths_from_offsets(np.array([depth_next]), np.array([dv]), np.array([dh]))[0]

@@ -47,6 +47,7 @@ from .controller import (
     pose_from_estimate,
 )
 from .path import ReferencePath
+from .predictive import HorizonSettings
 from .replan import ReplanEvent, ReplanPolicy, ReplanSettings
 from .strategies import Strategy
 
@@ -95,6 +96,7 @@ class NavSettings:
     gains: Gains = Gains()
     replan: ReplanSettings = field(default_factory=ReplanSettings)
     speed_mm_s: float = CRUISE_MM_S
+    horizon: HorizonSettings | None = field(default_factory=HorizonSettings)
 
 
 @dataclass(frozen=True)
@@ -126,7 +128,8 @@ class Navigator:
         self.ekf = make_online(params, LOOP_FILTER, settings.seed)
         est = self.strategy.control_estimator
         self.control = None if est in (None, LOOP_FILTER) else make_online(params, est, settings.seed)
-        self.controller = PathController(LOOP_NEEDLE.eps, LOOP_NEEDLE.k, settings.gains)
+        self.controller = PathController(LOOP_NEEDLE.eps, LOOP_NEEDLE.k, settings.gains, insertion_frame=self.M,
+                                         horizon=settings.horizon, speed_mm_s=settings.speed_mm_s)
         self.roll_rate = RollRate()
         self.schedule = schedule
         if not self.strategy.feedback and schedule is None:

@@ -34,9 +34,11 @@ depth. Which segments lead, and the signed offset that drives each one, are the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,10 @@ class TorsionParams:
     phi_max_deg: float = 60.0
     advance_ref_mm: float = 0.1
 
+    def as_tuple(self) -> tuple[float, float, float, float, float]:
+        """(a_deg, b, c, d, phi_max_deg): the arguments of :func:`increment_rad`."""
+        return (float(self.a_deg), float(self.b), float(self.c), float(self.d), float(self.phi_max_deg))
+
 
 def delta_phi(delta_t, params: TorsionParams = TorsionParams()) -> np.ndarray:
     """Eq. (4.41): torsion increment (radians) per reference step for tip offset ``delta_t`` (mm)."""
@@ -71,6 +77,23 @@ def saturated_increment(phi_prev, delta_t, params: TorsionParams = TorsionParams
     over_deg = np.rad2deg(np.abs(phi_prev)) - params.phi_max_deg
     decay = np.where(over_deg >= 0.0, np.exp(-params.d * np.abs(over_deg)), 1.0)
     return inc * decay
+
+
+@njit(cache=True)
+def increment_rad(phi_prev, delta_t, a_deg, b, c, d, phi_max_deg, scale):
+    """:func:`saturated_increment` for one scalar, compiled (a controller's prediction calls
+    it inside its own compiled loop): the same (4.40)-(4.41), radians in and out, the
+    parameters those of :class:`TorsionParams` (:meth:`TorsionParams.as_tuple`)."""
+    mag = abs(delta_t)
+    if mag == 0.0:
+        return 0.0
+    step = a_deg / (1.0 + math.exp(-b * (mag - c))) - a_deg / (1.0 + math.exp(b * c))
+    if delta_t < 0.0:
+        step = -step
+    over = abs(phi_prev) * 180.0 / math.pi - phi_max_deg
+    if over >= 0.0:
+        step *= math.exp(-d * over)
+    return step * math.pi / 180.0 * scale
 
 
 def simulate_torsion(depth_mm: np.ndarray, drive_mm: np.ndarray, leading: np.ndarray,
