@@ -98,6 +98,7 @@ offsets: nothing else is known.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -108,7 +109,7 @@ from ..estimation.needles.pbn4.simulate import lengths_from_offsets
 from ..geometry.frames import apply_inverse_transform, apply_transform
 from ..geometry.rotations import quaternion_to_matrix, rot_x, rot_y, rot_z
 from .path import Projection, ReferencePath
-from .predictive import HorizonSettings, HorizonSolver, HorizonState
+from .predictive import HorizonPrediction, HorizonSettings, HorizonSolver, HorizonState, _profile
 
 #: the closed loop's needle (CONTRACTS §6)
 K_NEEDLE = 9.25e-4          # mm^-2, Table 4.1's largest
@@ -285,7 +286,7 @@ class PathController:
 
     def __init__(self, eps: float, k_nominal: float = K_NEEDLE, gains: Gains = Gains(),
                  max_offset_mm: float = MAX_OFFSET_MM, insertion_frame: np.ndarray | None = None,
-                 horizon: HorizonSettings | None = None, speed_mm_s: float = CRUISE_MM_S):
+                 horizon: HorizonSettings | None = None, speed_mm_s: float = CRUISE_MM_S, obstacles=None):
         self.eps = float(eps)
         self.k_nominal = float(k_nominal)
         self.gains = gains
@@ -295,9 +296,11 @@ class PathController:
         self.speed = float(speed_mm_s)
         self.solver = None
         if horizon is not None and self.M is not None:
-            self.solver = HorizonSolver(self.eps, self.max_offset_mm, gains.max_offset_rate_mm_s / self.speed, horizon)
+            self.solver = HorizonSolver(self.eps, self.max_offset_mm, gains.max_offset_rate_mm_s / self.speed, horizon,
+                                        obstacles=obstacles)
         self._knots = None
         self._local: dict = {}
+        self.prediction: HorizonPrediction | None = None   # the last row's (world track)
 
     def _slew(self, dv: float, dh: float, dt: float) -> tuple[float, float]:
         lim = self.max_offset_mm
@@ -315,31 +318,46 @@ class PathController:
         pts, target, t_end, _ = self._local[key]
         return pts, target, t_end
 
-    def _predictive(self, pose: ControlPose, path: ReferencePath, law: tuple[float, float],
-                    dt: float) -> tuple[float, float]:
-        """The offsets the receding-horizon solve (:mod:`.predictive`) asks for at the next row."""
+    def _solve(self, pose: ControlPose, path: ReferencePath, law: tuple[float, float],
+               margin_mm: float) -> tuple[np.ndarray, HorizonPrediction]:
+        """The receding-horizon solve (:mod:`.predictive`) on ``path`` from this row's state:
+        (knots, their prediction, track mapped to the world). The controller's state is not changed."""
         pts, target, t_end = self._in_insertion_frame(path)
         lead = path.project(pose.lead_tip)
         j0 = int(np.clip(np.searchsorted(path.s, lead.s) - 1, 0, len(path.s) - 2))
         u0 = self.delta
         st = HorizonState(rear=pose.rear_untwisted, command=u0, front_lead_mm=max(abs(u0[0]), abs(u0[1])),
-                          front_twist=pose.front_twist, k=pose.k, twist_gain=pose.twist_gain)
-        starts = [np.tile(np.array(law, float), (len(self.solver.at), 1))]
+                          front_twist=pose.front_twist, k=pose.k, twist_gain=pose.twist_gain, margin_mm=margin_mm)
+        # starts: the last row's knots, the law's offsets held, the path's curvature ahead inverted at this pose
+        at = self.solver.at
+        idx = np.minimum(np.searchsorted(path.s, lead.s + at), len(path.s) - 1)
+        ahead = [offsets_for_curvature(path.kappa[i], pose, self.eps) for i in idx]
+        starts = [np.tile(np.array(law, float), (len(at), 1)), np.array(ahead, float)]
         if self._knots is not None:
             starts.insert(0, self._knots)
         steps = self.solver.steps_for(path.length - lead.s)
         knots, _ = self.solver.solve(st, starts, pts, j0, target, t_end, steps)
-        self._knots = knots
-        from .predictive import _profile
+        pred = self.solver.predict(st, knots, pts, j0, target, t_end)
+        world = apply_inverse_transform(self.M, pred.track) if len(pred.track) else pred.track
+        return knots, dataclasses.replace(pred, track=world, heading=pred.heading @ self.M[:3, :3])
 
-        return _profile(self.speed * dt, float(u0[0]), float(u0[1]), knots, self.solver.at)
+    def predict(self, pose: ControlPose, path: ReferencePath, margin_mm: float = 0.0) -> HorizonPrediction | None:
+        """What the receding-horizon controller would do on ``path`` from ``pose`` (world track);
+        None without the horizon (the law) or a pose. For the replanning policy's comparison."""
+        if self.solver is None or pose is None or pose.rear_untwisted is None:
+            return None
+        law = offsets_for_curvature(desired_curvature(pose, path.project(pose.position),
+                                                      self.gains.natural_length(kappa_max(self.k_nominal)),
+                                                      kappa_max(pose.k, self.max_offset_mm)), pose, self.eps)
+        return self._solve(pose, path, law, margin_mm)[1]
 
     def hold(self, depth_next: float) -> Command:
         dv, dh = self.delta
         lengths = lengths_from_offsets(np.array([depth_next]), np.array([dv]), np.array([dh]))[0]
         return Command(lengths, np.full(3, np.nan), dv, dh, math.nan, math.nan, math.nan)
 
-    def step(self, pose: ControlPose | None, path: ReferencePath, depth_next: float, dt: float) -> Command:
+    def step(self, pose: ControlPose | None, path: ReferencePath, depth_next: float, dt: float,
+             margin_mm: float = 0.0) -> Command:
         if pose is None:
             return self.hold(depth_next)
         kmax = kappa_max(pose.k, self.max_offset_mm)
@@ -347,7 +365,9 @@ class PathController:
         c = desired_curvature(pose, proj, self.gains.natural_length(kappa_max(self.k_nominal)), kmax)
         dv, dh = offsets_for_curvature(c, pose, self.eps)
         if self.solver is not None and pose.rear_untwisted is not None:
-            dv, dh = self._predictive(pose, path, (dv, dh), dt)
+            knots, self.prediction = self._solve(pose, path, (dv, dh), margin_mm)
+            self._knots = knots
+            dv, dh = _profile(self.speed * dt, float(self.delta[0]), float(self.delta[1]), knots, self.solver.at)
             c = curvature_of_offsets(dv, dh, pose, self.eps)
         dv, dh = self._slew(dv, dh, dt)
         self.delta = (dv, dh)

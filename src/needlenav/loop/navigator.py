@@ -42,7 +42,6 @@ from .controller import (
     OffsetSchedule,
     PathController,
     RollRate,
-    curvature_of_offsets,
     kappa_max,
     pose_from_estimate,
 )
@@ -128,8 +127,13 @@ class Navigator:
         self.ekf = make_online(params, LOOP_FILTER, settings.seed)
         est = self.strategy.control_estimator
         self.control = None if est in (None, LOOP_FILTER) else make_online(params, est, settings.seed)
+        obstacles = None
+        if self.strategy.replan and scene is not None and settings.horizon is not None:
+            from ..planning.validity import FieldLookup
+
+            obstacles = FieldLookup(scene, LOOP_NEEDLE.radius_mm, transform=invert_rigid(self.M))
         self.controller = PathController(LOOP_NEEDLE.eps, LOOP_NEEDLE.k, settings.gains, insertion_frame=self.M,
-                                         horizon=settings.horizon, speed_mm_s=settings.speed_mm_s)
+                                         horizon=settings.horizon, speed_mm_s=settings.speed_mm_s, obstacles=obstacles)
         self.roll_rate = RollRate()
         self.schedule = schedule
         if not self.strategy.feedback and schedule is None:
@@ -177,16 +181,16 @@ class Navigator:
             accel = 0.0
             pose = pose_from_estimate(ctl.position, ctl.quaternion, ctl.roll_deg, lengths, self.M, LOOP_NEEDLE.eps,
                                       k_hat, use_roll=self.strategy.use_roll, roll_rate=rate, roll_accel=accel)
-            cmd = self.controller.step(pose, self.path, depth_next, dt)
-            if self.policy is not None and pose is not None and self.pending is None:
+            margin = 0.0
+            if self.policy is not None:
+                margin = self.policy.margin(float(ctl.pos_std_mm[int(np.argmin(lengths))]))
+            cmd = self.controller.step(pose, self.path, depth_next, dt, margin)
+            pred = self.controller.prediction
+            if self.policy is not None and pose is not None and self.pending is None and pred is not None:
                 r = int(np.argmin(lengths))
-                lead = float(np.max(lengths) - np.min(lengths))
-                L = self.controller.gains.natural_length(kappa_max(LOOP_NEEDLE.k))
-                # the needle's curvature now (the offsets just commanded) and how fast the slew limit lets it change
-                curv = curvature_of_offsets(*self.controller.delta, pose, LOOP_NEEDLE.eps)
-                curv_rate = k_hat * self.controller.gains.max_offset_rate_mm_s / self.settings.speed_mm_s
-                event = self.policy.consider(t, depth_now, pose, self.path, float(ctl.pos_std_mm[r]), L,
-                                             kappa_max(k_hat), lead, curv, curv_rate)
+                remaining = self.path.length - self.path.project(pose.lead_tip).s
+                event = self.policy.consider(t, depth_now, self.path, pred, remaining, float(ctl.pos_std_mm[r]), kappa_max(k_hat),
+                                             lambda p: self.controller.predict(pose, p, margin))
                 if event is not None:
                     self.events.append(event)
                     if event.ok:

@@ -76,19 +76,21 @@ from numba import njit
 
 from ..estimation.needles.pbn4.model import arc_series
 from ..estimation.needles.torsion import TorsionParams, increment_rad
+from ..planning.validity import lookup_point
 
 
 @dataclass(frozen=True)
 class HorizonSettings:
     """The receding-horizon controller's settings (module docstring)."""
 
-    horizon_mm: float = 100.0
+    horizon_mm: float = 150.0
     beyond_target_mm: float = 10.0
     step_mm: float = 0.5
     knots_mm: tuple = (2.0, 5.0, 10.0, 18.0, 30.0, 50.0)
     path_weight_per_mm: float = 1.0
     target_weight: float = 20.0
     smoothness: float = 0.01
+    obstacle_weight_per_mm: float = 100.0
     iterations: int = 3
     difference_mm: float = 1e-3
 
@@ -150,12 +152,33 @@ def _lead_tip(x, y, z, th, ps, dv, dh, phi, k, eps):
 
 
 @njit(cache=True)
+def _lead_heading(th, ps, dv, dh, phi, k, eps):
+    """The leading tip's unit tangent (insertion frame): R_x(phi) R_z(ps) R_y(th) R_arc e_x,
+    R_arc e_x = (1 - C w, S xi_H, -S xi_V) for the arc's rotation vector (0, xi_V, xi_H)."""
+    h = 0.5 * eps
+    s = max(max(dv, 0.0) - h * th, max(dh, 0.0) - h * ps, max(-dv, 0.0) + h * th, max(-dh, 0.0) + h * ps)
+    xv, xh = k * (dv - eps * th) * s, k * (dh - eps * ps) * s
+    w = xv * xv + xh * xh
+    S, C, _, _, _ = arc_series(w)
+    p0, p1, p2 = 1.0 - C * w, S * xh, -S * xv
+    ct, st, cp, sp = math.cos(th), math.sin(th), math.cos(ps), math.sin(ps)
+    a = ct * p0 + st * p2
+    c = -st * p0 + ct * p2
+    u0 = cp * a - sp * p1
+    u1 = sp * a + cp * p1
+    cf, sf = math.cos(phi), math.sin(phi)
+    return u0, cf * u1 - sf * c, sf * u1 + cf * c
+
+
+@njit(cache=True)
 def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref_mm, pts, j0, target, t_end,
-            step, n_steps, slew, umax, w_path, w_target, res):
-    """One prediction (module docstring); writes the residuals into ``res`` ndarray(>= 3 n_steps + 3):
-    the path terms of the steps, then the target term at [3 n_steps, 3 n_steps + 3); zeros
-    where the prediction has stopped. Returns the number of steps predicted (n_steps when
-    the target plane was not reached)."""
+            step, n_steps, slew, umax, w_path, w_target, entry, margin, w_clear, grid, inv, has_mask, mask, radius,
+            res, track, heading):
+    """One prediction (module docstring); writes the residuals into ``res`` ndarray(>= 4 n_steps + 3):
+    the path terms of the steps [0, 3 n), the target term [3 n, 3 n + 3), the obstacle terms
+    [3 n + 3, 4 n + 3); zeros where the prediction has stopped — and the predicted leading
+    tips and their unit tangents into ``track`` and ``heading`` ndarray(>= n_steps, 3). Returns the number of steps predicted
+    (n_steps when the target plane was not reached)."""
     x, y, z, th, ps = y0[0], y0[1], y0[2], y0[3], y0[4]
     dv, dh = u0v, u0h
     dmax = front0
@@ -163,7 +186,8 @@ def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref
     j = j0
     sw = math.sqrt(w_path * step)
     tw = math.sqrt(w_target)
-    res[:3 * n_steps + 3] = 0.0
+    res[:4 * n_steps + 3] = 0.0
+    cw = math.sqrt(w_clear * step)
     px, py, pz = _lead_tip(x, y, z, th, ps, dv, dh, phi, k, eps)
     g_prev = (px - target[0]) * t_end[0] + (py - target[1]) * t_end[1] + (pz - target[2]) * t_end[2]
     a_deg, b, c, dd, phimax = tors[0], tors[1], tors[2], tors[3], tors[4]
@@ -173,7 +197,6 @@ def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref
         nv = min(max(dv + min(max(tv - dv, -lim), lim), -umax), umax)
         nh = min(max(dh + min(max(th_ - dh, -lim), lim), -umax), umax)
         # (4.24), explicit midpoint, offsets linear over the step
-        ct = math.cos(th)
         mth = th + 0.5 * step * k * (dv - eps * th)
         mps = ps + 0.5 * step * k * (dh - eps * ps)
         mct = math.cos(mth)
@@ -201,11 +224,22 @@ def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref
             res[m] = tw * (px + f * (tx - px) - target[0])
             res[m + 1] = tw * (py + f * (ty - py) - target[1])
             res[m + 2] = tw * (pz + f * (tz - pz) - target[2])
+            track[n, 0], track[n, 1], track[n, 2] = tx, ty, tz
+            heading[n, 0], heading[n, 1], heading[n, 2] = _lead_heading(th, ps, dv, dh, phi, k, eps)
             return n + 1
+        track[n, 0], track[n, 1], track[n, 2] = tx, ty, tz
+        heading[n, 0], heading[n, 1], heading[n, 2] = _lead_heading(th, ps, dv, dh, phi, k, eps)
         j, cx, cy, cz = _closest(pts, j, tx, ty, tz, 4, 16)
         res[3 * n] = sw * (tx - cx)
         res[3 * n + 1] = sw * (ty - cy)
         res[3 * n + 2] = sw * (tz - cz)
+        if w_clear > 0.0:
+            _, clear = lookup_point(tx, ty, tz, grid, inv, has_mask, mask)
+            near = min(math.sqrt((tx - entry[0]) ** 2 + (ty - entry[1]) ** 2 + (tz - entry[2]) ** 2),
+                       math.sqrt((tx - target[0]) ** 2 + (ty - target[1]) ** 2 + (tz - target[2]) ** 2))
+            short = min(margin, 0.5 * near) - (clear - radius)
+            if short > 0.0:
+                res[3 * n_steps + 3 + n] = cw * short
         px, py, pz, g_prev = tx, ty, tz, g
     return n_steps
 
@@ -222,6 +256,7 @@ class HorizonState:
     front_twist: float
     k: float
     twist_gain: float
+    margin_mm: float = 0.0
 
 
 class HorizonSolver:
@@ -230,7 +265,7 @@ class HorizonSolver:
     (knots ndarray(n, 2), cost)."""
 
     def __init__(self, eps: float, max_offset_mm: float, slew_per_mm: float, settings: HorizonSettings = HorizonSettings(),
-                 torsion: TorsionParams = TorsionParams()):
+                 torsion: TorsionParams = TorsionParams(), obstacles=None):
         self.eps = float(eps)
         self.umax = float(max_offset_mm)
         self.slew = float(slew_per_mm)
@@ -240,7 +275,15 @@ class HorizonSolver:
         self.at = np.asarray(settings.knots_mm, float)
         self.max_steps = int(round(settings.horizon_mm / settings.step_mm))
         self.n_steps = self.max_steps
-        self._res = np.empty(3 * self.max_steps + 3)
+        self._res = np.empty(4 * self.max_steps + 3)
+        self.track = np.zeros((self.max_steps, 3))
+        self.heading = np.zeros((self.max_steps, 3))
+        if obstacles is None:   # no scene: the obstacle term is off (placeholders for the compiled call)
+            self._obst = (0.0, np.zeros((2, 2, 2), np.float32), np.eye(4), False, np.zeros((1, 1, 1), np.bool_), 0.0)
+        else:
+            # the interpolated clearance may exceed the exact one by the field's band: ask for it on top
+            self._obst = (settings.obstacle_weight_per_mm, obstacles.grid, obstacles.inv, obstacles.has_mask,
+                          obstacles.mask, obstacles.radius + obstacles.band)
 
     def steps_for(self, remaining_mm: float) -> int:
         """Steps of the horizon for a leading tip ``remaining_mm`` of path short of the target."""
@@ -250,17 +293,20 @@ class HorizonSolver:
     def residuals(self, x: np.ndarray, st: HorizonState, pts, j0, target, t_end) -> tuple[np.ndarray, int]:
         s = self.settings
         knots = x.reshape(-1, 2)
+        w_clear, grid, inv, has_mask, mask, radius = self._obst
         n = rollout(knots, self.at, st.rear, float(st.command[0]), float(st.command[1]), float(st.front_lead_mm),
                     float(st.front_twist), float(st.k), self.eps, float(st.twist_gain), self.tors, self.ref, pts,
                     int(j0), target, t_end, s.step_mm, self.n_steps, self.slew, self.umax, s.path_weight_per_mm,
-                    s.target_weight, self._res)
+                    s.target_weight, pts[0], float(st.margin_mm), w_clear, grid, inv, has_mask, mask, radius,
+                    self._res, self.track, self.heading)
         prev = np.concatenate([np.array(st.command, float), x])
         smooth = math.sqrt(s.smoothness) * (prev[2:] - prev[:-2])
-        return np.concatenate([self._res[:3 * self.n_steps + 3], smooth]), n
+        return np.concatenate([self._res[:4 * self.n_steps + 3], smooth]), n
 
     def solve(self, st: HorizonState, starts: list, pts: np.ndarray, j0: int, target: np.ndarray,
-              t_end: np.ndarray, n_steps: int) -> tuple[np.ndarray, float]:
-        """Levenberg-Marquardt from the best of ``starts`` (knot arrays ndarray(n, 2))."""
+              t_end: np.ndarray, n_steps: int, iterations: int | None = None) -> tuple[np.ndarray, float]:
+        """Levenberg-Marquardt from the best of ``starts`` (knot arrays ndarray(n, 2)),
+        ``iterations`` (default: the settings') steps."""
         s = self.settings
         self.n_steps = int(n_steps)
         x = r = None
@@ -272,7 +318,7 @@ class HorizonSolver:
                 x, r, cost = xk, rk, float(rk @ rk)
         mu = 1e-3
         h = s.difference_mm
-        for _ in range(s.iterations):
+        for _ in range(s.iterations if iterations is None else iterations):
             J = np.empty((r.size, x.size))
             for i in range(x.size):
                 xi = x.copy()
@@ -296,3 +342,38 @@ class HorizonSolver:
             if not improved:
                 break
         return x.reshape(-1, 2), cost
+
+    def predict(self, st: HorizonState, knots: np.ndarray, pts, j0, target, t_end) -> "HorizonPrediction":
+        """The prediction of ``knots`` (the last :meth:`solve`'s horizon): its track and its terms."""
+        r, n = self.residuals(np.asarray(knots, float).ravel(), st, pts, j0, target, t_end)
+        m = 3 * self.n_steps
+        tgt = r[m:m + 3]
+        reached = n < self.n_steps
+        return HorizonPrediction(track=self.track[:n].copy(), heading=self.heading[:n].copy(),
+                                 step_mm=self.settings.step_mm, reached=reached,
+                                 terminal_error_mm=float(np.linalg.norm(tgt)) / math.sqrt(self.settings.target_weight)
+                                 if reached else math.inf,
+                                 path_cost=float(r[:m] @ r[:m]), target_cost=float(tgt @ tgt),
+                                 obstacle_cost=float(r[m + 3:m + 3 + self.n_steps] @ r[m + 3:m + 3 + self.n_steps]))
+
+
+@dataclass(frozen=True)
+class HorizonPrediction:
+    """A solve's prediction: the leading tip's track and unit tangents ndarray(n, 3) (insertion
+    frame; point i after (i + 1) steps of ``step_mm`` of rear depth), whether it reaches the target plane within the horizon, the predicted target
+    error there (mm; inf when it does not reach it) and the cost's three terms."""
+
+    track: np.ndarray
+    heading: np.ndarray
+    step_mm: float
+    reached: bool
+    terminal_error_mm: float
+    path_cost: float
+    target_cost: float
+    obstacle_cost: float
+
+    @property
+    def outcome_cost(self) -> float:
+        """What a different path is judged on: the target and obstacle terms (a path's own
+        deviation term is relative to that path)."""
+        return self.target_cost + self.obstacle_cost
