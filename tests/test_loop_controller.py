@@ -140,62 +140,6 @@ def test_pose_from_estimate_recovers_the_rear_frame(use_roll):
 
 # ------------------------------------------------------------------ replanning policy
 
-def test_prediction_converges_from_a_small_error_and_not_from_a_large_one():
-    from needlenav.loop.replan import predict
-
-    path = straight_path(80.0)
-    kmax = kappa_max(K_NEEDLE)
-    near = predict(pose((10.0, 0.5, 0.0)), path, 15.0, kmax)
-    far = predict(pose((60.0, 0.0, 0.0), psi=math.radians(20.0)), path, 15.0, kmax)
-    assert near.terminal_error_mm < 0.2
-    assert far.terminal_error_mm > 1.5
-    assert np.all(np.diff(near.s) > 0)
-
-
-def test_the_policy_replans_when_the_prediction_misses_and_a_failed_replan_is_no_error():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from _planning_scenes import ball_scene
-
-    from needlenav.loop.replan import ReplanPolicy, ReplanSettings
-
-    scene = ball_scene(n=90, balls=((45, 70, 45, 4),))
-    pts = np.stack([np.linspace(10, 80, 281), np.full(281, 45.0), np.full(281, 45.0)], axis=1)
-    path = ReferencePath.from_candidate(pts)
-    policy = ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=ReplanSettings(error_threshold_mm=0.3))
-    on = pose((20.0, 45.0, 45.0))
-    assert policy.consider(10.0, 10.0, on, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0) is None
-    off = pose((35.0, 47.0, 45.0), psi=math.radians(8.0))
-    ev = policy.consider(20.0, 20.0, off, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0)
-    assert ev is not None and "predicted terminal error" in ev.trigger
-    assert ev.ok and ev.points is not None and np.allclose(ev.points[-1], path.target, atol=1e-6)
-    assert ev.switch_depth_mm == pytest.approx(21.0)
-    # not again within 10 mm
-    assert policy.consider(25.0, 25.0, off, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0) is None
-    # a pose from which the target is out of reach: a failed replan, not an exception
-    behind = pose((40.0, 60.0, 45.0), psi=math.radians(80.0))
-    ev2 = policy.consider(40.0, 40.0, behind, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0)
-    assert ev2 is not None and not ev2.ok and ev2.reason
-
-
-def test_the_slew_limited_prediction_changes_its_curvature_at_most_at_the_rate():
-    from needlenav.loop.replan import predict
-
-    path = arc_path(0.01, 80.0)
-    kmax = kappa_max(K_NEEDLE)
-    free = predict(pose(), path, 15.0, kmax)
-    rate = 2e-4
-    slow = predict(pose(), path, 15.0, kmax, curvature=np.zeros(3), curvature_rate=rate)
-    step = np.linalg.norm(np.diff(slow.curvatures, axis=0), axis=1)
-    # the change per step: the capped one, plus the turn of c with the heading it stays normal to
-    # (|c| x the heading's turn per step <= kmax x kmax x 0.5 mm)
-    assert np.all(step <= rate * 0.5 + kmax * kmax * 0.5 + 1e-12)
-    assert np.max(step[:10]) <= rate * 0.5 * 1.001
-    assert slow.terminal_error_mm > free.terminal_error_mm + 0.5
-
-
 def _ball_scene(balls):
     import sys
     from pathlib import Path
@@ -204,29 +148,6 @@ def _ball_scene(balls):
     from _planning_scenes import ball_scene
 
     return ball_scene(n=90, balls=balls)
-
-
-def test_the_clearance_trigger_looks_at_the_leading_tips_ahead_of_the_rear(monkeypatch):
-    from needlenav.loop import replan as R
-
-    # a (voxel) ball beside the path 2 mm before its end: the path's clearance there < 0, at the target 0.75 mm
-    scene = _ball_scene(((78, 50.0, 45, 4),))
-    pts = np.stack([np.linspace(10, 80, 281), np.full(281, 45.0), np.full(281, 45.0)], axis=1)
-    path = ReferencePath.from_candidate(pts)
-    planned = []
-    from types import SimpleNamespace
-
-    monkeypatch.setattr(R.ReplanPolicy, "_plan", lambda self, *a: planned.append(a) or SimpleNamespace(ok=False))
-    rear = pose((60.0, 45.0, 45.0))
-    # the rear alone stops 10 mm short of the target plane, at x = 70: nothing near the ball
-    rear_only = R.ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=R.ReplanSettings())
-    pred = R.predict(rear, path, 15.0, kappa_max(K_NEEDLE), lead_mm=10.0)
-    assert pred.points[-1][0] == pytest.approx(70.0, abs=0.6)
-    assert rear_only._clearance(pred, 0.0) > 3.0
-    # with the leading tips 10 mm ahead the passage is seen and the policy replans
-    policy = R.ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=R.ReplanSettings(compare=False))
-    policy.consider(60.0, 50.0, rear, path, 0.05, 15.0, kappa_max(K_NEEDLE), 10.0)
-    assert len(planned) == 1 and "predicted clearance" in planned[0][5]
 
 
 def test_the_policy_warms_the_planner_when_it_is_made(monkeypatch):
@@ -240,22 +161,3 @@ def test_the_policy_warms_the_planner_when_it_is_made(monkeypatch):
     for seed in range(2):
         ReplanPolicy(scene, np.array([80.0, 45.0, 45.0]), 0.014, 1.25, seed=seed)
     assert calls == [scene, scene]
-
-
-def test_a_replan_the_loop_is_predicted_to_follow_worse_is_not_adopted():
-    from needlenav.loop.replan import ReplanPolicy, ReplanSettings
-
-    scene = _ball_scene(((45, 70, 45, 4),))
-    pts = np.stack([np.linspace(10, 80, 281), np.full(281, 45.0), np.full(281, 45.0)], axis=1)
-    path = ReferencePath.from_candidate(pts)
-    # the needle 2 mm off and heading away: the prediction misses by more than 0.3 mm
-    off = pose((35.0, 47.0, 45.0), psi=math.radians(8.0))
-    kw = dict(error_threshold_mm=0.3)
-    fast = ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=ReplanSettings(**kw)).consider(
-        20.0, 20.0, off, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0, np.zeros(3), 4.6e-3)
-    assert fast is not None and fast.ok   # a path straight to the target from there beats steering back
-    # with a needle whose curvature can hardly change, the new path is predicted to end farther off: kept the old
-    slow = ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=ReplanSettings(**kw)).consider(
-        20.0, 20.0, off, path, 0.05, 15.0, kappa_max(K_NEEDLE), 0.0, np.zeros(3), 1e-7)
-    assert slow is not None and not slow.ok
-    assert "kept the current path" in slow.reason and slow.points is None

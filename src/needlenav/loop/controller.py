@@ -109,7 +109,7 @@ from ..estimation.needles.pbn4.simulate import lengths_from_offsets
 from ..geometry.frames import apply_inverse_transform, apply_transform
 from ..geometry.rotations import quaternion_to_matrix, rot_x, rot_y, rot_z
 from .path import Projection, ReferencePath
-from .predictive import HorizonPrediction, HorizonSettings, HorizonSolver, HorizonState, _profile
+from .predictive import HorizonPrediction, HorizonSettings, HorizonSolver, HorizonState, command_profile
 
 #: the closed loop's needle (CONTRACTS §6)
 K_NEEDLE = 9.25e-4          # mm^-2, Table 4.1's largest
@@ -300,7 +300,8 @@ class PathController:
                                         obstacles=obstacles)
         self._knots = None
         self._local: dict = {}
-        self.prediction: HorizonPrediction | None = None   # the last row's (world track)
+        self.prediction: HorizonPrediction | None = None   # the last solve's (world track)
+        self._solved_from, self._solved_path, self._since_mm = (0.0, 0.0), None, 0.0
 
     def _slew(self, dv: float, dh: float, dt: float) -> tuple[float, float]:
         lim = self.max_offset_mm
@@ -365,9 +366,15 @@ class PathController:
         c = desired_curvature(pose, proj, self.gains.natural_length(kappa_max(self.k_nominal)), kmax)
         dv, dh = offsets_for_curvature(c, pose, self.eps)
         if self.solver is not None and pose.rear_untwisted is not None:
-            knots, self.prediction = self._solve(pose, path, (dv, dh), margin_mm)
-            self._knots = knots
-            dv, dh = _profile(self.speed * dt, float(self.delta[0]), float(self.delta[1]), knots, self.solver.at)
+            # solved again every solve_every_mm of insertion (and at once on a new path); between
+            # solves the command follows the last solve's profile
+            if (self._knots is None or path is not self._solved_path
+                    or self._since_mm >= self.solver.settings.solve_every_mm - 1e-9):
+                self._knots, self.prediction = self._solve(pose, path, (dv, dh), margin_mm)
+                self._solved_from, self._solved_path, self._since_mm = self.delta, path, 0.0
+            self._since_mm += self.speed * dt
+            dv, dh = command_profile(self._since_mm, float(self._solved_from[0]), float(self._solved_from[1]),
+                                     self._knots, self.solver.at)
             c = curvature_of_offsets(dv, dh, pose, self.eps)
         dv, dh = self._slew(dv, dh, dt)
         self.delta = (dv, dh)

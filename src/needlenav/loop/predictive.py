@@ -91,12 +91,13 @@ class HorizonSettings:
     target_weight: float = 20.0
     smoothness: float = 0.01
     obstacle_weight_per_mm: float = 100.0
-    iterations: int = 3
+    iterations: int = 6
+    solve_every_mm: float = 0.5
     difference_mm: float = 1e-3
 
 
 @njit(cache=True)
-def _profile(s, u0v, u0h, knots, at):
+def command_profile(s, u0v, u0h, knots, at):
     """The commanded profile at depth s ahead: piecewise linear from (u0v, u0h) at 0 through
     the knots ndarray(n, 2) at ``at`` ndarray(n) mm, held after the last."""
     prev_s, pv, ph = 0.0, u0v, u0h
@@ -193,7 +194,7 @@ def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref
     a_deg, b, c, dd, phimax = tors[0], tors[1], tors[2], tors[3], tors[4]
     lim = slew * step
     for n in range(n_steps):
-        tv, th_ = _profile((n + 1) * step, u0v, u0h, knots, at)
+        tv, th_ = command_profile((n + 1) * step, u0v, u0h, knots, at)
         nv = min(max(dv + min(max(tv - dv, -lim), lim), -umax), umax)
         nh = min(max(dh + min(max(th_ - dh, -lim), lim), -umax), umax)
         # (4.24), explicit midpoint, offsets linear over the step
