@@ -15,7 +15,13 @@ from needlenav.estimation.needles.torsion import TorsionParams, increment_rad, s
 from needlenav.loop.controller import K_NEEDLE, MAX_OFFSET_MM
 from needlenav.loop.navigator import LOOP_NEEDLE
 from needlenav.loop.path import ReferencePath
-from needlenav.loop.predictive import HorizonPrediction, HorizonSettings, HorizonSolver, HorizonState, command_profile
+from needlenav.loop.predictive import (
+    HorizonPrediction,
+    HorizonSettings,
+    HorizonSolver,
+    HorizonState,
+    command_profile,
+)
 from needlenav.loop.replan import ReplanPolicy, ReplanSettings
 from needlenav.planning.validity import FieldLookup
 

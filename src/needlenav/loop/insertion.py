@@ -60,6 +60,7 @@ from .navigator import (
     open_loop_schedule,
 )
 from .path import ReferencePath
+from .predictive import HorizonSettings
 from .replan import ReplanSettings
 from .strategies import get_strategy
 
@@ -131,12 +132,13 @@ class LoopResult:
 def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nominal", sigma_mm: float = 0.14,
                   rate_hz: float = 10.0, seed: int = 0, *, gains: Gains = Gains(),
                   replan: ReplanSettings = ReplanSettings(), faults: FaultStream | None = None,
-                  on_row=None) -> LoopResult:
+                  on_row=None, horizon: HorizonSettings | None = HorizonSettings()) -> LoopResult:
     """Run one insertion of ``plan``'s best path (module docstring); a :class:`LoopResult`.
 
     ``scene``: the plan's scene (replanning, and the clearance of the true track);
     ``faults``: EM dropouts and outliers on the sensor rows (:class:`FaultStream`; None: none);
-    ``on_row(depth_mm, target_depth_mm)``: progress callback.
+    ``on_row(depth_mm, target_depth_mm)``: progress callback; ``horizon``: the receding-horizon
+    controller's settings (:mod:`.predictive`; None: the law of :mod:`.controller` alone).
     """
     from ..estimation.needles.pbn4.truth import TrueNeedle
 
@@ -159,8 +161,9 @@ def run_insertion(plan, scene, strategy: str = "replan", mismatch: str = "nomina
         simulation["faults"] = faults.to_dict()
     fault_rng = np.random.default_rng(s_faults)
     params = loop_params(M, sigma_mm, simulation)
-    schedule = open_loop_schedule(path, A, rate_hz, gains) if not strat.feedback else None
-    nav = Navigator(path, params, NavSettings(strat, rate_hz, int(seed), gains, replan), scene=scene,
+    schedule = open_loop_schedule(path, A, rate_hz, gains, horizon=horizon) if not strat.feedback else None
+    settings = NavSettings(strat, rate_hz, int(seed), gains, replan, horizon=horizon)
+    nav = Navigator(path, params, settings, scene=scene,
                     schedule=schedule, kmax_per_mm=float(plan.needle["kmax_per_mm"]))
     truth = TrueNeedle(LOOP_NEEDLE, mis, A, np.random.default_rng(s_slip))
     noise = np.random.default_rng(s_noise)

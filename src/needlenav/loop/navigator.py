@@ -189,8 +189,8 @@ class Navigator:
             if self.policy is not None and pose is not None and self.pending is None and pred is not None:
                 r = int(np.argmin(lengths))
                 remaining = self.path.length - self.path.project(pose.lead_tip).s
-                event = self.policy.consider(t, depth_now, self.path, pred, remaining, float(ctl.pos_std_mm[r]), kappa_max(k_hat),
-                                             lambda p: self.controller.predict(pose, p, margin))
+                event = self.policy.consider(t, depth_now, self.path, pred, remaining, float(ctl.pos_std_mm[r]),
+                                             kappa_max(k_hat), lambda p: self.controller.predict(pose, p, margin))
                 if event is not None:
                     self.events.append(event)
                     if event.ok:
@@ -213,15 +213,18 @@ class Navigator:
 
 
 def open_loop_schedule(path: ReferencePath, tracker_from_insertion: np.ndarray, rate_hz: float,
-                       gains: Gains = Gains(), speed_mm_s: float = CRUISE_MM_S) -> OffsetSchedule:
-    """The ``open`` strategy's offsets (:mod:`.strategies`): the feedback law following ``path``
+                       gains: Gains = Gains(), speed_mm_s: float = CRUISE_MM_S,
+                       horizon: HorizonSettings | None = HorizonSettings()) -> OffsetSchedule:
+    """The ``open`` strategy's offsets (:mod:`.strategies`): the feedback controller (the
+    receding horizon of :mod:`.predictive`, or the law with ``horizon`` None) following ``path``
     on the nominal needle (no mismatch) with its exact pose, recorded against the commanded
     rear depth until its leading tip reaches the target plane (or 1.5 x the length + 20 mm)."""
     from ..estimation.needles.pbn4.truth import TrueNeedle
 
     needle = TrueNeedle(LOOP_NEEDLE, tracker_from_insertion=tracker_from_insertion, rng=0)
     M = invert_rigid(tracker_from_insertion)
-    ctrl = PathController(LOOP_NEEDLE.eps, LOOP_NEEDLE.k, gains)
+    ctrl = PathController(LOOP_NEEDLE.eps, LOOP_NEEDLE.k, gains, insertion_frame=M, horizon=horizon,
+                          speed_mm_s=speed_mm_s)
     roll_rate = RollRate()
     from ..geometry.rotations import rotation_to_quaternion
 
@@ -251,14 +254,16 @@ def open_loop_schedule(path: ReferencePath, tracker_from_insertion: np.ndarray, 
 
 
 def replay(log, plan, params: EstimationParams, strategy: Strategy, rate_hz: float, seed: int, scene=None,
-           gains: Gains = Gains(), replan: ReplanSettings = ReplanSettings()) -> list[Command]:
+           gains: Gains = Gains(), replan: ReplanSettings = ReplanSettings(),
+           horizon: HorizonSettings | None = HorizonSettings()) -> list[Command]:
     """The commands a :class:`Navigator` issues on a recorded ``log`` (an InsertionLog) for
     ``plan``'s best path — the log and the plan only (the scene for ``replan``)."""
     path = ReferencePath.from_candidate(plan.best.points, plan.best.curve)
     A = invert_rigid(np.asarray(params.insertion_frame, float))
-    schedule = open_loop_schedule(path, A, rate_hz, gains) if not strategy.feedback else None
-    nav = Navigator(path, params, NavSettings(strategy, rate_hz, int(seed), gains, replan), scene=scene,
-                    schedule=schedule, kmax_per_mm=float(plan.needle["kmax_per_mm"]))
+    schedule = open_loop_schedule(path, A, rate_hz, gains, horizon=horizon) if not strategy.feedback else None
+    settings = NavSettings(strategy, rate_hz, int(seed), gains, replan, horizon=horizon)
+    nav = Navigator(path, params, settings, scene=scene, schedule=schedule,
+                    kmax_per_mm=float(plan.needle["kmax_per_mm"]))
     out = []
     for r in range(len(log)):
         ns = nav.step(float(log.t[r]), log.lengths[r], log.sensors[r])

@@ -178,8 +178,8 @@ def rollout(knots, at, y0, u0v, u0h, front0, phi0, k, eps, twist_gain, tors, ref
     """One prediction (module docstring); writes the residuals into ``res`` ndarray(>= 4 n_steps + 3):
     the path terms of the steps [0, 3 n), the target term [3 n, 3 n + 3), the obstacle terms
     [3 n + 3, 4 n + 3); zeros where the prediction has stopped — and the predicted leading
-    tips and their unit tangents into ``track`` and ``heading`` ndarray(>= n_steps, 3). Returns the number of steps predicted
-    (n_steps when the target plane was not reached)."""
+    tips and their unit tangents into ``track`` and ``heading`` ndarray(>= n_steps, 3).
+    Returns the number of steps predicted (n_steps when the target plane was not reached)."""
     x, y, z, th, ps = y0[0], y0[1], y0[2], y0[3], y0[4]
     dv, dh = u0v, u0h
     dmax = front0
@@ -265,8 +265,9 @@ class HorizonSolver:
     insertion frame: ``solve(state, starts, path points, j0, target, end tangent, steps)`` ->
     (knots ndarray(n, 2), cost)."""
 
-    def __init__(self, eps: float, max_offset_mm: float, slew_per_mm: float, settings: HorizonSettings = HorizonSettings(),
-                 torsion: TorsionParams = TorsionParams(), obstacles=None):
+    def __init__(self, eps: float, max_offset_mm: float, slew_per_mm: float,
+                 settings: HorizonSettings = HorizonSettings(), torsion: TorsionParams = TorsionParams(),
+                 obstacles=None):
         self.eps = float(eps)
         self.umax = float(max_offset_mm)
         self.slew = float(slew_per_mm)
@@ -361,8 +362,9 @@ class HorizonSolver:
 @dataclass(frozen=True)
 class HorizonPrediction:
     """A solve's prediction: the leading tip's track and unit tangents ndarray(n, 3) (insertion
-    frame; point i after (i + 1) steps of ``step_mm`` of rear depth), whether it reaches the target plane within the horizon, the predicted target
-    error there (mm; inf when it does not reach it) and the cost's three terms."""
+    frame in the solver, world from the controller; point i after (i + 1) steps of ``step_mm``
+    of rear depth), whether it reaches the target plane within the horizon, the predicted
+    target error there (mm; inf when it does not reach it) and the cost's three terms."""
 
     track: np.ndarray
     heading: np.ndarray
