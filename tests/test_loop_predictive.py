@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import sys
 from pathlib import Path
 
@@ -79,7 +81,7 @@ def test_the_prediction_is_the_true_needle_when_the_needle_obeys_the_model():
         if j % 5 == 0:
             tips.append(truth.leading_tip())
     err = np.linalg.norm(np.array(tips) - pred.track, axis=1)
-    assert np.max(np.abs(np.degrees(truth.tips()[2]))) > 5.0      # the twist matters here
+    assert np.max(np.abs(truth.tips()[2])) > 5.0      # degrees: the twist matters here
     assert np.max(err) < 0.05, np.max(err)
 
 
@@ -181,8 +183,11 @@ def test_a_failed_replan_is_recorded_and_is_no_error():
     scene = ball_scene(n=90, balls=((45, 70, 45, 4),))
     path = line((10, 45, 45), (80, 45, 45))
     policy = ReplanPolicy(scene, path.target, 0.014, 1.25, seed=0, settings=ReplanSettings())
+    # heading away from the target: the prediction never reaches its plane
     back = prediction(np.stack([40.0 - 0.5 * np.arange(1, 41), np.full(40, 60.0), np.full(40, 45.0)], axis=1),
-                      terminal=30.0, target_cost=1e4)
+                      terminal=math.inf, target_cost=0.0, reached=False)
     back = HorizonPrediction(**{**back.__dict__, "heading": np.tile([-1.0, 0.0, 0.0], (40, 1))})
     ev = policy.consider(40.0, 40.0, path, back, 30.0, 0.05, 0.0185, lambda p: None)
-    assert ev is not None and not ev.ok and ev.reason
+    assert ev is not None and "does not reach" in ev.trigger
+    assert not ev.ok and ev.reason
+    assert json.loads(json.dumps(ev.to_json(), allow_nan=False))["predicted_error_mm"] is None

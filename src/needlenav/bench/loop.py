@@ -88,15 +88,17 @@ def _tilted(chord: np.ndarray, deg: float) -> np.ndarray:
     return math.cos(a) * u + math.sin(a) * np.cross(axis, u)   # Rodrigues, axis perpendicular to u
 
 
-def make_plans(out: Path, scene, config: LoopBenchConfig, progress=None) -> list[dict]:
-    """Plan (or read from ``DIR/plans/``) every query x tilt; the list of path records."""
+def make_plans(out: Path, scene, config: LoopBenchConfig, progress=None, queries: list[dict] | None = None) -> list[dict]:
+    """Plan (or read from ``DIR/plans/``) every query x tilt; the list of path records.
+    ``queries``: ``[{"name", "entry", "target"}]`` (default: the demo queries of the built-in
+    brain, :func:`needlenav.scene.mni.mni_queries`), indexed by ``config.queries``."""
     from ..io.plan_json import read_plan_json, write_plan_json
     from ..planning.from_pose import plan_from_pose
     from ..planning.pipeline import plan_entry_area
     from ..scene.entry import entry_points
     from ..scene.mni import mni_queries
 
-    queries = mni_queries()
+    queries = mni_queries() if queries is None else queries
     folder = out / "plans"
     folder.mkdir(parents=True, exist_ok=True)
     items = [(qi, ti) for qi in config.queries for ti in range(len(config.tilts_deg))]

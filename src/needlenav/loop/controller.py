@@ -4,6 +4,14 @@ Everything here sees only what a real system sees: the estimate of one row (trac
 torsion included), that row's encoder lengths and the path. Frames and the model are
 those of :mod:`needlenav.estimation.needles.pbn4.model` (thesis (4.21)-(4.32)).
 
+Two controllers share :class:`PathController`: the receding-horizon controller of
+:mod:`.predictive` (the default: it steers the *leading tip*, predicting it through the
+nominal model with the torsion law to the target plane), and the law below (§2-§3), which
+steers the rear frame and is the predictive controller's starting point each solve and the
+controller when no horizon is configured (``horizon=None``). Measured on the 16 hardest
+nominal insertions of the loop bench (``feedback``): target error max 3.46 mm with the law,
+0.81 mm with the horizon (docs/closed_loop.md).
+
 1. The controlled pose: the rear frame X_r
 ------------------------------------------
 The kinematics (4.24) act on the rear frame X_r (arc length l_r = min_i l_i): its position
@@ -279,9 +287,13 @@ class Command:
 
 
 class PathController:
-    """The feedback law with its one piece of state, the last commanded offsets (slew limit).
+    """The path-following controller: the receding horizon of :mod:`.predictive` when
+    ``horizon`` and ``insertion_frame`` are given (``obstacles``: a FieldLookup in the
+    insertion frame, for the obstacle term), else the law (§2-§3). State: the last commanded
+    offsets (slew limit) and the last solve (its knots, its prediction).
 
-    ``step(pose, path, depth_next, dt)`` -> :class:`Command`; ``pose`` None holds the offsets.
+    ``step(pose, path, depth_next, dt, margin_mm)`` -> :class:`Command`; ``pose`` None holds
+    the offsets. ``predict(pose, path, margin_mm)``: a solve on another path, state untouched.
     """
 
     def __init__(self, eps: float, k_nominal: float = K_NEEDLE, gains: Gains = Gains(),
@@ -347,10 +359,13 @@ class PathController:
         None without the horizon (the law) or a pose. For the replanning policy's comparison."""
         if self.solver is None or pose is None or pose.rear_untwisted is None:
             return None
-        law = offsets_for_curvature(desired_curvature(pose, path.project(pose.position),
-                                                      self.gains.natural_length(kappa_max(self.k_nominal)),
-                                                      kappa_max(pose.k, self.max_offset_mm)), pose, self.eps)
-        return self._solve(pose, path, law, margin_mm)[1]
+        return self._solve(pose, path, self._law(pose, path.project(pose.position))[1], margin_mm)[1]
+
+    def _law(self, pose: ControlPose, proj: Projection) -> tuple[np.ndarray, tuple[float, float]]:
+        """The law's desired curvature (§2) and its offsets (§3, before clipping and slew)."""
+        c = desired_curvature(pose, proj, self.gains.natural_length(kappa_max(self.k_nominal)),
+                              kappa_max(pose.k, self.max_offset_mm))
+        return c, offsets_for_curvature(c, pose, self.eps)
 
     def hold(self, depth_next: float) -> Command:
         dv, dh = self.delta
@@ -361,10 +376,8 @@ class PathController:
              margin_mm: float = 0.0) -> Command:
         if pose is None:
             return self.hold(depth_next)
-        kmax = kappa_max(pose.k, self.max_offset_mm)
         proj = path.project(pose.position)
-        c = desired_curvature(pose, proj, self.gains.natural_length(kappa_max(self.k_nominal)), kmax)
-        dv, dh = offsets_for_curvature(c, pose, self.eps)
+        c, (dv, dh) = self._law(pose, proj)
         if self.solver is not None and pose.rear_untwisted is not None:
             # solved again every solve_every_mm of insertion (and at once on a new path); between
             # solves the command follows the last solve's profile

@@ -42,28 +42,42 @@ follow-the-leader, the front carries the newest twist). Per step h of rear depth
 
 The choice: a least-squares fit over the horizon
 -------------------------------------------------
-The commanded profile is piecewise linear in d from the offsets last commanded (d = 0) through
-knots u_1..u_n at ``knots_mm`` ahead, held after the last: 2n unknowns. They minimise
+The commanded profile is piecewise linear in d from the offsets commanded when the solve
+starts (d = 0) through knots u_1..u_n at ``knots_mm`` ahead (2, 5, 10, 18, 30, 50 mm), held
+after the last: 12 unknowns. They minimise
 
-    J = sum_j w h |tip_j - P(tip_j)|^2  +  W |tip_stop - target|^2  +  lam sum_i |u_i - u_{i-1}|^2
+    J = sum_j w h |tip_j - P(tip_j)|^2 + W |tip_stop - target|^2
+        + w_o h sum_j max(0, m_j - c(tip_j))^2 + lam sum_i |u_i - u_{i-1}|^2
 
-over the horizon (``horizon_mm`` of rear depth, steps h): P the closest point of the path
-(polyline, local search), tip_stop the predicted leading tip where it crosses the target
-plane (the stopping rule's plane through the target normal to the path's end tangent,
-interpolated between steps; the prediction ends there; no term when it does not get there
-within the horizon). Solved by Levenberg-Marquardt with a forward-difference Jacobian,
-warm-started from the previous row's knots (the first row: the law of :mod:`.controller`),
-knots projected onto |u| <= 20 mm after each step. The row's command is the profile's first
-0.1 mm (one row) — then everything is solved again from the next estimate (receding
-horizon), which is what corrects the model's errors (k, the torsion constants, the lag,
-the curvature's variation with depth, the slip: the nominal model knows none of them).
+over the horizon — to the target plane and ``beyond_target_mm`` (10 mm) past the leading
+tip's remaining path, at most ``horizon_mm`` (150 mm), in steps h = 0.5 mm: P the closest
+point of the path (polyline, local search), tip_stop the predicted leading tip where it
+crosses the target plane (the stopping rule's plane through the target normal to the
+path's end tangent, interpolated between steps; the prediction ends there; no term when it
+does not get there). The obstacle term is on only where the scene is known (the ``replan``
+strategy): c the scene's trilinearly interpolated surface clearance
+(:func:`needlenav.planning.validity.lookup_point`) less the needle radius and the field's
+overestimate bound E (so the exact clearance keeps the margin), m_j the margin (the
+replanning policy's 2 sigma + 0.25 mm) relaxed to half the distance to the path's first
+point or to the target near them (a target may lie closer than m to an obstacle).
 
-Costs (measured): one prediction of 40 steps ~10 us compiled; a row's solve (3
-iterations x 7 predictions) ~0.3 ms.
+Solved by Levenberg-Marquardt (forward-difference Jacobian, 6 iterations, knots projected
+onto |u| <= 20 mm), started from the best of: the previous solve's knots, the law of
+:mod:`.controller` held, and the path's curvature at the knots ahead inverted through the
+model at this pose (a long horizon from a held command predicts the twist a path-shaped
+profile avoids; measured: a cold start from the law alone fell into a zig-zag minimum on
+L3-stn tilt 12 and touched). Solved again every ``solve_every_mm`` (0.5 mm) of insertion
+and at once on a new path; between solves the command follows the profile, then the next
+solve starts from the next estimate (receding horizon) — which is what corrects the model's
+errors (k, the torsion constants, the lag, the curvature's variation with depth, the slip:
+the nominal model knows none of them). k is the estimate's k_hat, so the on-line k of the
+filter enters the prediction.
 
 Choices: w = 1 per mm, W = 20 (the target error is worth 20 mm of path at 1 mm off),
-lam = 0.01 mm^-2 (a 10 mm change of offset costs as much as 1 mm off the path over 1 mm);
-knots at 3, 8 and 16 mm; horizon 20 mm in steps of 0.5 mm.
+w_o = 100 per mm, lam = 0.01 mm^-2 (a 10 mm change of offset costs as much as 1 mm off the
+path over 1 mm). Costs (measured with both cores busy, so upper bounds): a prediction
+~0.9 us per step (147 us for 160 steps, with the call's overhead), a 160-step solve ~9 ms;
+an insertion of 70 mm solves ~140 times.
 """
 
 from __future__ import annotations

@@ -114,7 +114,9 @@ class ReplanEvent:
              "ok": bool(self.ok), "ms": float(self.ms),
              "length_mm": None if self.length_mm is None else float(self.length_mm),
              "depth_mm": float(self.depth_mm), "switch_depth_mm": float(self.switch_depth_mm),
-             "trigger": self.trigger, "predicted_error_mm": float(self.predicted_error_mm),
+             "trigger": self.trigger,
+             # inf when the prediction did not reach the target plane: JSON has no infinity
+             "predicted_error_mm": float(self.predicted_error_mm) if math.isfinite(self.predicted_error_mm) else None,
              "margin_mm": float(self.margin_mm), "reason": self.reason}
         if self.points is not None:
             d["points"] = np.round(np.asarray(self.points, float), 4).tolist()

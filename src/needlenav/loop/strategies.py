@@ -13,10 +13,14 @@ Every strategy runs the same on-line EKF (k estimated on line) for ``est.csv`` �
 rule of every strategy; ``feedback-geometric`` steers on the geometric pose
 (``make_online(..., "geometric")``), computed beside it.
 
-``open``'s offsets (:func:`needlenav.loop.navigator.open_loop_schedule`): the offsets the
-feedback law commands when it follows the plan in the *nominal* model (no mismatch, the
-nominal torsion law) knowing the nominal needle's exact pose — the plan's curvature along
-depth inverted through the nominal model, torsion predicted by it — replayed against the
+Every feedback strategy steers with the same controller (the receding horizon of
+:mod:`needlenav.loop.predictive`): they differ in the pose it is given (and ``replan`` in
+the scene it knows: its horizon also keeps the predicted leading tip a margin from the
+obstacles, and it replans the path, :mod:`needlenav.loop.replan`).
+
+``open``'s offsets (:func:`needlenav.loop.navigator.open_loop_schedule`): the offsets that
+controller commands when it follows the plan in the *nominal* model (no mismatch, the
+nominal torsion law) knowing the nominal needle's exact pose — replayed against the
 commanded rear depth, with no feedback.
 """
 
