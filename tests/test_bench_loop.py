@@ -13,7 +13,7 @@ from needlenav.errors import BadInputError
 
 pytestmark = pytest.mark.slow
 
-SMALL = dict(queries=(2,), tilts_deg=(12.0,), seeds=1, strategies=("open", "feedback"), presets=("nominal",))
+SMALL = dict(queries=(2,), tilts_deg=(12.0,), seeds=1, strategies=("open", "feedback", "replan"), presets=("nominal",))
 TIMING = ("replan_ms_median", "replan_ms_p95", "replan_ms_max", "seconds_run")
 
 
@@ -33,7 +33,7 @@ def test_outputs(bench_dir):
     for name in ("results.csv", "summary.json", "report.md", "fig_loop.png", "jobs.jsonl", "plans"):
         assert (bench_dir / name).exists(), name
     r = rows(bench_dir / "results.csv")
-    assert len(r) == 2 and list(r[0]) == list(COLUMNS)
+    assert len(r) == 3 and list(r[0]) == list(COLUMNS)
     s = json.loads((bench_dir / "summary.json").read_text())
     cell = s["feedback"]["nominal"]
     assert set(cell) >= {"target_error_mm", "collision_rate", "replans_median", "replan_ms"}
@@ -56,6 +56,15 @@ def test_other_settings_on_the_same_folder_are_refused(bench_dir):
 def test_two_process_workers_give_the_serial_results(bench_dir, tmp_path):
     out = tmp_path / "proc"
     run_loop_bench(out, quick=True, backend="process", workers=2, **SMALL)
+    a, b = rows(bench_dir / "results.csv"), rows(out / "results.csv")
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in TIMING} for r in rs]  # noqa: E731
+    assert strip(a) == strip(b)
+
+
+def test_a_dask_cluster_gives_the_serial_results(bench_dir, tmp_path):
+    pytest.importorskip("dask.distributed")
+    out = tmp_path / "dask"
+    run_loop_bench(out, quick=True, backend="dask", workers=1, **SMALL)
     a, b = rows(bench_dir / "results.csv"), rows(out / "results.csv")
     strip = lambda rs: [{k: v for k, v in r.items() if k not in TIMING} for r in rs]  # noqa: E731
     assert strip(a) == strip(b)
