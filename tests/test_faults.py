@@ -1,4 +1,4 @@
-"""EM faults: injection (bench.estimation.faults), gating that reports, frozen sensors,
+"""EM faults: injection (estimation.faults), gating that reports, frozen sensors,
 confidence flags, re-acquisition (estimation.filters.monitoring and the sequential filters);
 the covariance stays symmetric positive definite over 10^5 random steps; batch studies."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from needlenav.bench.estimation import faults
+from needlenav.estimation import faults
 from needlenav.errors import BadInputError
 from needlenav.estimation import metrics
 from needlenav.estimation.filters import monitoring

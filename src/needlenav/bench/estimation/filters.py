@@ -42,7 +42,7 @@ from ...io.atomic import json_safe, write_csv, write_json
 from ...jobs.runner import run_jobs
 from ..runlog import RunLog
 from . import fig45
-from .faults import inject_dropouts, inject_outliers
+from ...estimation.faults import inject_dropouts, inject_outliers
 from .timing import timed
 
 METHODS = ("ekf", "ukf", "pf", "geometric")

@@ -3,7 +3,7 @@
 Real EM tracking near metal throws outliers, drops samples (one coil or the whole
 tracker) and occasionally freezes (a coil that repeats its last reading). This module
 gives the filters what they need to survive them and to say when they could not. (Logs
-with such faults are made for studies by :mod:`needlenav.bench.estimation.faults`.)
+with such faults are made for studies by :mod:`needlenav.estimation.faults`.)
 
 Detection:
 
