@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 from numba import njit
 
-from needlenav.estimation import faults
 from needlenav.errors import BadInputError
-from needlenav.estimation import metrics
+from needlenav.estimation import faults, metrics
 from needlenav.estimation.filters import monitoring
 from needlenav.estimation.filters.kalman import predict_step, update_step
 from needlenav.estimation.filters.ukf import (

@@ -36,13 +36,13 @@ from pathlib import Path
 import numpy as np
 
 from ...estimation import metrics
+from ...estimation.faults import inject_dropouts, inject_outliers
 from ...estimation.needles import five_dof
 from ...estimation.registry import get_model, make_filter
 from ...io.atomic import json_safe, write_csv, write_json
 from ...jobs.runner import run_jobs
 from ..runlog import RunLog
 from . import fig45
-from ...estimation.faults import inject_dropouts, inject_outliers
 from .timing import timed
 
 METHODS = ("ekf", "ukf", "pf", "geometric")
