@@ -67,6 +67,23 @@ def test_quaternions_and_matrices_round_trip_with_w_non_negative():
     np.testing.assert_allclose(rotations.quaternion_to_matrix(-2.0 * q), R, atol=1e-12)
 
 
+def test_the_compiled_quaternions_are_scipys_on_rotation_matrices():
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(5000, random_state=3).as_matrix()
+    # the four branches of Markley's method: large trace, and each diagonal entry largest
+    R[:4] = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    ref = Rotation.from_matrix(R).as_quat()
+    ref = np.concatenate([ref[:, 3:], ref[:, :3]], axis=1)
+    ref[ref[:, 0] < 0] *= -1.0
+    got = rotations.rotation_to_quaternion(R)
+    # q and -q are one rotation: compare up to the sign where w = 0
+    same = np.minimum(np.abs(got - ref).max(axis=1), np.abs(got + ref).max(axis=1))
+    assert np.max(same) < 1e-15 * 10
+    assert np.all(got[:, 0] >= 0) and np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-15)
+    assert rotations.rotation_to_quaternion(R[:6].reshape(2, 3, 3, 3)).shape == (2, 3, 4)
+
+
 def test_an_undefined_quaternion_gives_an_undefined_matrix():
     q = np.array([[np.nan] * 4, [0.0] * 4, [1.0, 0.0, 0.0, 0.0]])
     R = rotations.quaternion_to_matrix(q)
