@@ -22,10 +22,12 @@ from needlenav.estimation.needles.pbn4.simulate import integrate_rear_pose
 from needlenav.estimation.needles.pbn4.simulate import simulate as simulate_pbn4
 from needlenav.estimation.needles.spbn.simulate import K1_NOMINAL, integrate_planar, simulate_spbn
 
-# sha256 (first 16 hex) of (t, lengths, sensors, valid, truth position, quaternion, roll) of
-# today's simulators (before the mismatch argument existed), sigma 0.14, seed 5
-BEFORE = {("spbn", "p1"): "dbad04107f0e90d6", ("spbn", "p3"): "add723f5b6858130",
-          ("pbn4", "planar-c"): "cca473caf75fc171", ("pbn4", "helix"): "f85512eec8368f3e"}
+# sha256 (first 16 hex) of (t, lengths, sensors, valid, truth position, quaternion rounded to
+# 12 decimals, roll) of today's simulators (before the mismatch argument existed), sigma 0.14,
+# seed 5 (the quaternions rounded: their conversion became a compiled one equal to scipy's to
+# 1e-16; the same digests with scipy's, checked on the commit before that change)
+BEFORE = {("spbn", "p1"): "bb9480f25f3d562f", ("spbn", "p3"): "8fbaeec5feb764eb",
+          ("pbn4", "planar-c"): "831cb33455c6b420", ("pbn4", "helix"): "7ecd3f5ae973f562"}
 
 
 def _sim(model, profile, seed=5, sigma=0.14, **kw):
@@ -35,7 +37,7 @@ def _sim(model, profile, seed=5, sigma=0.14, **kw):
 def _digest(sim):
     m = hashlib.sha256()
     for a in (sim.log.t, sim.log.lengths, sim.log.sensors, sim.log.valid, sim.truth.position,
-              sim.truth.quaternion, sim.truth.roll_deg):
+              np.round(sim.truth.quaternion, 12) + 0.0, sim.truth.roll_deg):
         m.update(np.ascontiguousarray(a).tobytes())
     return m.hexdigest()[:16]
 
