@@ -73,6 +73,9 @@ errors (k, the torsion constants, the lag, the curvature's variation with depth,
 the nominal model knows none of them). k is the estimate's k_hat, so the on-line k of the
 filter enters the prediction.
 
+Receding-horizon control: Mayne, Rawlings, Rao & Scokaert (2000), "Constrained model
+predictive control: stability and optimality", Automatica 36, 789-814.
+
 Choices: w = 1 per mm, W = 20 (the target error is worth 20 mm of path at 1 mm off),
 w_o = 100 per mm, lam = 0.01 mm^-2 (a 10 mm change of offset costs as much as 1 mm off the
 path over 1 mm). Costs (measured with both cores busy, so upper bounds): a prediction
