@@ -2,8 +2,8 @@
 
 What it looks at
 ----------------
-The controller's own prediction (:mod:`.predictive`): every row the receding-horizon
-controller predicts the leading tip, under the offsets it has chosen, to the target plane
+The controller's own prediction (:mod:`.predictive`): at every solve (every 0.5 mm) the
+receding-horizon controller predicts the leading tip, under the offsets it has chosen, to the target plane
 — the nominal model with the torsion law, k_hat, the slew limit, and (this strategy knows
 the scene) a penalty on every predicted point whose clearance falls short of the margin.
 When even the best offsets on the current path are predicted to fail, the path is what
@@ -17,8 +17,8 @@ prediction and replans when either
   predicted track falls short of the margin m = ``margin_sigmas`` x pos_std +
   ``margin_floor_mm`` (2 sigma + 0.25 mm; pos_std = the estimate's sqrt(trace P_pos) of the
   rear segment, from the EKF's covariance) — relaxed to half the distance to the target
-  within 2 m of it (a target may lie closer than m to an obstacle; the controller's
-  penalty uses the same ramp);
+  within twice the margin of it (a target may lie closer than m to an obstacle; the
+  controller's penalty uses the same ramp);
 
 and at most one replan per ``min_interval_mm`` (10 mm) of insertion; none when less than
 ``min_remaining_mm`` (10 mm) of path remains before the leading tip (too short to correct
