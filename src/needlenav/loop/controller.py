@@ -8,9 +8,9 @@ Two controllers share :class:`PathController`: the receding-horizon controller o
 :mod:`.predictive` (the default: it steers the *leading tip*, predicting it through the
 nominal model with the torsion law to the target plane), and the law below (§2-§3), which
 steers the rear frame and is the predictive controller's starting point each solve and the
-controller when no horizon is configured (``horizon=None``). Measured on the 16 hardest
-nominal insertions of the loop bench (``feedback``): target error max 3.46 mm with the law,
-0.81 mm with the horizon (docs/closed_loop.md).
+controller when no horizon is configured (``horizon=None``). Measured on the full loop bench
+(nominal, ``feedback``, 57 insertions): target error median / p95 / max 0.14 / 1.74 / 3.46 mm
+with the law, 0.09 / 0.26 / 1.67 mm with the horizon (docs/closed_loop.md).
 
 1. The controlled pose: the rear frame X_r
 ------------------------------------------
