@@ -88,7 +88,8 @@ def _tilted(chord: np.ndarray, deg: float) -> np.ndarray:
     return math.cos(a) * u + math.sin(a) * np.cross(axis, u)   # Rodrigues, axis perpendicular to u
 
 
-def make_plans(out: Path, scene, config: LoopBenchConfig, progress=None, queries: list[dict] | None = None) -> list[dict]:
+def make_plans(out: Path, scene, config: LoopBenchConfig, progress=None,
+               queries: list[dict] | None = None) -> list[dict]:
     """Plan (or read from ``DIR/plans/``) every query x tilt; the list of path records.
     ``queries``: ``[{"name", "entry", "target"}]`` (default: the demo queries of the built-in
     brain, :func:`needlenav.scene.mni.mni_queries`), indexed by ``config.queries``."""
