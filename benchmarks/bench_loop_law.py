@@ -4,7 +4,8 @@
 
 The same jobs as ``needlenav bench loop`` (:func:`needlenav.bench.loop.make_jobs`: the demo
 paths in ``--plans`` — a full bench's ``plans/`` folder —, 3 seeds, 3 presets, the same
-insertion seeds), run with ``horizon=None`` (:func:`needlenav.loop.insertion.run_insertion`):
+insertion seeds), run by the bench's own :func:`~needlenav.bench.loop.run_job` with ``law``
+set (``run_insertion(horizon=None)``):
 the law of :mod:`needlenav.loop.controller` steers. For judging each estimator with the
 controller that suits it best (the geometric pose does better with the law). ``replan``
 is not offered: its policy reads the horizon's prediction. Writes ``DIR2/results.csv`` (the
@@ -20,34 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from needlenav.bench.loop import COLUMNS, LoopBenchConfig, make_jobs
-from needlenav.io.atomic import json_safe, write_csv, write_text
+from needlenav.bench.loop import COLUMNS, LoopBenchConfig, make_jobs, run_job
+from needlenav.io.atomic import write_csv, write_text
 from needlenav.jobs.runner import run_jobs
-
-_SCENE: dict = {}
-
-
-def run_law_job(job: dict) -> dict:
-    from needlenav.io.plan_json import read_plan_json
-    from needlenav.loop.insertion import run_insertion
-    from needlenav.scene.loading import load_scene
-
-    if "mni" not in _SCENE:
-        _SCENE["mni"] = load_scene(builtin="mni")
-    t0 = time.perf_counter()
-    res = run_insertion(read_plan_json(job["plan_file"]), _SCENE["mni"], job["strategy"], job["mismatch"],
-                        job["sigma_mm"], job["rate_hz"], job["seed"], horizon=None)
-    s = res.summary
-    row = {k: job[k] for k in ("key", "strategy", "mismatch", "query", "tilt_deg", "seed", "path_length_mm",
-                               "path_kmax_per_mm")}
-    row.update({k: s[k] for k in ("target_error_mm", "max_deviation_mm", "min_true_surface_clearance_mm", "collided",
-                                  "replans", "replans_ok", "stop_reason", "rows", "depth_mm")})
-    for k in ("median", "p95", "max"):
-        row[f"replan_ms_{k}"] = s["replan_ms"][k]
-    row["estimate_e_t_median_mm"] = s["estimate"]["e_t_median_mm"]
-    row["estimate_roll_p95_deg"] = s["estimate"]["roll_p95_deg"]
-    row["seconds_run"] = time.perf_counter() - t0
-    return json_safe(row)
 
 
 def main() -> int:
@@ -76,9 +52,9 @@ def main() -> int:
             if plan.feasible:
                 rec.update(length_mm=plan.best.metrics["length_mm"], kmax=plan.best.metrics["k_max_per_mm"])
             paths.append(rec)
-    jobs = make_jobs(config, paths)
+    jobs = [{**job, "law": True} for job in make_jobs(config, paths)]
     t0 = time.perf_counter()
-    records = sorted((r for _, r in run_jobs(run_law_job, jobs, backend="process", workers=args.workers)),
+    records = sorted((r for _, r in run_jobs(run_job, jobs, backend="process", workers=args.workers)),
                      key=lambda r: r["key"])
     wall = time.perf_counter() - t0
     out = Path(args.out)

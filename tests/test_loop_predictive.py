@@ -69,8 +69,7 @@ def test_the_prediction_is_the_true_needle_when_the_needle_obeys_the_model():
     sol = solver()
     at = sol.at
     path = line((0, 0, 0), (200, 0, 0), 801)     # far target: the prediction runs its whole horizon
-    sol.n_steps = 120
-    pred = sol.predict(state(), knots, *local(path)[:1], 0, *local(path)[1:])
+    pred = sol.predict(state(), knots, *local(path)[:1], 0, *local(path)[1:], 120)
     assert len(pred.track) == 120
     truth = TrueNeedle(LOOP_NEEDLE, rng=0)
     tips = []
@@ -95,10 +94,9 @@ def test_the_solve_brings_the_leading_tip_back_onto_the_path_and_to_the_target()
     st = state(rear=(20.0, 1.0, -0.5, 0.0, 0.0))
     steps = sol.steps_for(60.0)
     hold = np.zeros((len(sol.at), 2))
-    sol.n_steps = steps
-    before = sol.predict(st, hold, pts, 80, target, t_end)
+    before = sol.predict(st, hold, pts, 80, target, t_end, steps)
     knots, cost = sol.solve(st, [hold], pts, 80, target, t_end, steps, iterations=20)
-    after = sol.predict(st, knots, pts, 80, target, t_end)
+    after = sol.predict(st, knots, pts, 80, target, t_end, steps)
     assert after.reached
     assert after.terminal_error_mm < 0.2 < before.terminal_error_mm
     assert np.linalg.norm(after.track[-1, 1:]) < 0.2
@@ -116,7 +114,7 @@ def test_the_obstacle_term_keeps_the_predicted_track_its_margin_from_an_obstacle
     results = []
     for sol in (blind, seeing):
         knots, _ = sol.solve(st, [np.zeros((len(sol.at), 2))], pts, 0, target, t_end, steps, iterations=20)
-        pred = sol.predict(st, knots, pts, 0, target, t_end)
+        pred = sol.predict(st, knots, pts, 0, target, t_end, steps)
         results.append(np.min(scene.surface_clearance(pred.track, 1.25)))
         assert pred.reached and pred.terminal_error_mm < 0.3
     assert results[0] < 0.0            # following the path touches

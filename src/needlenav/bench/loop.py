@@ -152,9 +152,11 @@ _SCENE: dict = {}
 
 
 def run_job(job: dict) -> dict:
-    """One insertion; its results.csv row (a plain dict)."""
+    """One insertion; its results.csv row (a plain dict). ``job["law"]`` true: steered by the
+    rear-frame law instead of the receding horizon (``run_insertion(horizon=None)``)."""
     from ..io.plan_json import read_plan_json
     from ..loop.insertion import run_insertion
+    from ..loop.predictive import HorizonSettings
     from ..scene.loading import load_scene
 
     if "mni" not in _SCENE:
@@ -162,7 +164,7 @@ def run_job(job: dict) -> dict:
     plan = read_plan_json(job["plan_file"])
     t0 = time.perf_counter()
     res = run_insertion(plan, _SCENE["mni"], job["strategy"], job["mismatch"], job["sigma_mm"], job["rate_hz"],
-                        job["seed"])
+                        job["seed"], horizon=None if job.get("law") else HorizonSettings())
     s = res.summary
     row = {k: job[k] for k in ("key", "strategy", "mismatch", "query", "tilt_deg", "seed", "path_length_mm",
                                "path_kmax_per_mm")}

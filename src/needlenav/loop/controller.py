@@ -311,7 +311,7 @@ class PathController:
             self.solver = HorizonSolver(self.eps, self.max_offset_mm, gains.max_offset_rate_mm_s / self.speed, horizon,
                                         obstacles=obstacles)
         self._knots = None
-        self._local: dict = {}
+        self._local: tuple | None = None
         self.prediction: HorizonPrediction | None = None   # the last solve's (world track)
         self._solved_from, self._solved_path, self._since_mm = (0.0, 0.0), None, 0.0
 
@@ -323,13 +323,12 @@ class PathController:
         return pv + float(np.clip(dv - pv, -step, step)), ph + float(np.clip(dh - ph, -step, step))
 
     def _in_insertion_frame(self, path: ReferencePath) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        key = id(path)
-        if key not in self._local:
+        """The path's points, target and end tangent in the insertion frame (the last path's kept)."""
+        if self._local is None or self._local[0] is not path:
             R, o = self.M[:3, :3], self.M[:3, 3]
-            self._local = {key: (np.ascontiguousarray(path.points @ R.T + o), path.target @ R.T + o,
-                                 R @ path.end_tangent, path)}
-        pts, target, t_end, _ = self._local[key]
-        return pts, target, t_end
+            self._local = (path, np.ascontiguousarray(path.points @ R.T + o), path.target @ R.T + o,
+                           R @ path.end_tangent)
+        return self._local[1:]
 
     def _solve(self, pose: ControlPose, path: ReferencePath, law: tuple[float, float],
                margin_mm: float) -> tuple[np.ndarray, HorizonPrediction]:
@@ -350,7 +349,7 @@ class PathController:
             starts.insert(0, self._knots)
         steps = self.solver.steps_for(path.length - lead.s)
         knots, _ = self.solver.solve(st, starts, pts, j0, target, t_end, steps)
-        pred = self.solver.predict(st, knots, pts, j0, target, t_end)
+        pred = self.solver.predict(st, knots, pts, j0, target, t_end, steps)
         world = apply_inverse_transform(self.M, pred.track) if len(pred.track) else pred.track
         return knots, dataclasses.replace(pred, track=world, heading=pred.heading @ self.M[:3, :3])
 
@@ -377,18 +376,19 @@ class PathController:
         if pose is None:
             return self.hold(depth_next)
         proj = path.project(pose.position)
-        c, (dv, dh) = self._law(pose, proj)
         if self.solver is not None and pose.rear_untwisted is not None:
-            # solved again every solve_every_mm of insertion (and at once on a new path); between
-            # solves the command follows the last solve's profile
+            # solved again every solve_every_mm of insertion (and at once on a new path), from the
+            # law's offsets among its starts; between solves the command follows the last profile
             if (self._knots is None or path is not self._solved_path
                     or self._since_mm >= self.solver.settings.solve_every_mm - 1e-9):
-                self._knots, self.prediction = self._solve(pose, path, (dv, dh), margin_mm)
+                self._knots, self.prediction = self._solve(pose, path, self._law(pose, proj)[1], margin_mm)
                 self._solved_from, self._solved_path, self._since_mm = self.delta, path, 0.0
             self._since_mm += self.speed * dt
             dv, dh = command_profile(self._since_mm, float(self._solved_from[0]), float(self._solved_from[1]),
                                      self._knots, self.solver.at)
             c = curvature_of_offsets(dv, dh, pose, self.eps)
+        else:
+            c, (dv, dh) = self._law(pose, proj)
         dv, dh = self._slew(dv, dh, dt)
         self.delta = (dv, dh)
         lengths = lengths_from_offsets(np.array([depth_next]), np.array([dv]), np.array([dh]))[0]

@@ -181,16 +181,14 @@ class Navigator:
             accel = 0.0
             pose = pose_from_estimate(ctl.position, ctl.quaternion, ctl.roll_deg, lengths, self.M, LOOP_NEEDLE.eps,
                                       k_hat, use_roll=self.strategy.use_roll, roll_rate=rate, roll_accel=accel)
-            margin = 0.0
-            if self.policy is not None:
-                margin = self.policy.margin(float(ctl.pos_std_mm[int(np.argmin(lengths))]))
+            pos_std = float(ctl.pos_std_mm[int(np.argmin(lengths))])   # the rear segment's
+            margin = 0.0 if self.policy is None else self.policy.margin(pos_std)
             cmd = self.controller.step(pose, self.path, depth_next, dt, margin)
             pred = self.controller.prediction
             if self.policy is not None and pose is not None and self.pending is None and pred is not None:
-                r = int(np.argmin(lengths))
                 remaining = self.path.length - self.path.project(pose.lead_tip).s
-                event = self.policy.consider(t, depth_now, self.path, pred, remaining, float(ctl.pos_std_mm[r]),
-                                             kappa_max(k_hat), lambda p: self.controller.predict(pose, p, margin))
+                event = self.policy.consider(t, depth_now, self.path, pred, remaining, pos_std, kappa_max(k_hat),
+                                             lambda p: self.controller.predict(pose, p, margin))
                 if event is not None:
                     self.events.append(event)
                     if event.ok:

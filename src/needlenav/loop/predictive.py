@@ -293,11 +293,10 @@ class HorizonSolver:
         self.ref = float(torsion.advance_ref_mm)
         self.at = np.asarray(settings.knots_mm, float)
         self.max_steps = int(round(settings.horizon_mm / settings.step_mm))
-        self.n_steps = self.max_steps
         self._res = np.empty(4 * self.max_steps + 3)
         self.track = np.zeros((self.max_steps, 3))
         self.heading = np.zeros((self.max_steps, 3))
-        if obstacles is None:   # no scene: the obstacle term is off (placeholders for the compiled call)
+        if obstacles is None:   # no scene: weight 0 turns the obstacle term off; tiny arrays fill its arguments
             self._obst = (0.0, np.zeros((2, 2, 2), np.float32), np.eye(4), False, np.zeros((1, 1, 1), np.bool_), 0.0)
         else:
             # the interpolated clearance may exceed the exact one by the field's band: ask for it on top
@@ -309,30 +308,32 @@ class HorizonSolver:
         s = self.settings
         return int(min(self.max_steps, max(4, math.ceil((remaining_mm + s.beyond_target_mm) / s.step_mm))))
 
-    def residuals(self, x: np.ndarray, st: HorizonState, pts, j0, target, t_end) -> tuple[np.ndarray, int]:
+    def residuals(self, x: np.ndarray, st: HorizonState, pts, j0, target, t_end,
+                  n_steps: int) -> tuple[np.ndarray, int]:
+        """The residual vector of knots ``x`` over ``n_steps`` steps, and the steps predicted."""
         s = self.settings
         knots = x.reshape(-1, 2)
         w_clear, grid, inv, has_mask, mask, radius = self._obst
         n = rollout(knots, self.at, st.rear, float(st.command[0]), float(st.command[1]), float(st.front_lead_mm),
                     float(st.front_twist), float(st.k), self.eps, float(st.twist_gain), self.tors, self.ref, pts,
-                    int(j0), target, t_end, s.step_mm, self.n_steps, self.slew, self.umax, s.path_weight_per_mm,
+                    int(j0), target, t_end, s.step_mm, int(n_steps), self.slew, self.umax, s.path_weight_per_mm,
                     s.target_weight, pts[0], float(st.margin_mm), w_clear, grid, inv, has_mask, mask, radius,
                     self._res, self.track, self.heading)
         prev = np.concatenate([np.array(st.command, float), x])
         smooth = math.sqrt(s.smoothness) * (prev[2:] - prev[:-2])
-        return np.concatenate([self._res[:4 * self.n_steps + 3], smooth]), n
+        return np.concatenate([self._res[:4 * n_steps + 3], smooth]), n
 
     def solve(self, st: HorizonState, starts: list, pts: np.ndarray, j0: int, target: np.ndarray,
               t_end: np.ndarray, n_steps: int, iterations: int | None = None) -> tuple[np.ndarray, float]:
         """Levenberg-Marquardt from the best of ``starts`` (knot arrays ndarray(n, 2)),
         ``iterations`` (default: the settings') steps."""
         s = self.settings
-        self.n_steps = int(n_steps)
+        n_steps = int(n_steps)
         x = r = None
         cost = math.inf
         for k0 in starts:
             xk = np.clip(np.asarray(k0, float).ravel(), -self.umax, self.umax)
-            rk, _ = self.residuals(xk, st, pts, j0, target, t_end)
+            rk, _ = self.residuals(xk, st, pts, j0, target, t_end, n_steps)
             if float(rk @ rk) < cost:
                 x, r, cost = xk, rk, float(rk @ rk)
         mu = 1e-3
@@ -342,7 +343,7 @@ class HorizonSolver:
             for i in range(x.size):
                 xi = x.copy()
                 xi[i] += h
-                ri, _ = self.residuals(xi, st, pts, j0, target, t_end)
+                ri, _ = self.residuals(xi, st, pts, j0, target, t_end, n_steps)
                 J[:, i] = (ri - r) / h
             A = J.T @ J
             g = J.T @ r
@@ -350,7 +351,7 @@ class HorizonSolver:
             for _ in range(4):
                 dx = np.linalg.solve(A + mu * (np.diag(np.diag(A)) + 1e-9 * np.eye(x.size)), -g)
                 xn = np.clip(x + dx, -self.umax, self.umax)
-                rn, _ = self.residuals(xn, st, pts, j0, target, t_end)
+                rn, _ = self.residuals(xn, st, pts, j0, target, t_end, n_steps)
                 cn = float(rn @ rn)
                 if cn < cost:
                     x, r, cost = xn, rn, cn
@@ -362,18 +363,19 @@ class HorizonSolver:
                 break
         return x.reshape(-1, 2), cost
 
-    def predict(self, st: HorizonState, knots: np.ndarray, pts, j0, target, t_end) -> "HorizonPrediction":
-        """The prediction of ``knots`` (the last :meth:`solve`'s horizon): its track and its terms."""
-        r, n = self.residuals(np.asarray(knots, float).ravel(), st, pts, j0, target, t_end)
-        m = 3 * self.n_steps
+    def predict(self, st: HorizonState, knots: np.ndarray, pts, j0, target, t_end,
+                n_steps: int) -> "HorizonPrediction":
+        """The prediction of ``knots`` over ``n_steps`` steps: its track and its terms."""
+        r, n = self.residuals(np.asarray(knots, float).ravel(), st, pts, j0, target, t_end, n_steps)
+        m = 3 * n_steps
         tgt = r[m:m + 3]
-        reached = n < self.n_steps
+        reached = n < n_steps
         return HorizonPrediction(track=self.track[:n].copy(), heading=self.heading[:n].copy(),
                                  step_mm=self.settings.step_mm, reached=reached,
                                  terminal_error_mm=float(np.linalg.norm(tgt)) / math.sqrt(self.settings.target_weight)
                                  if reached else math.inf,
                                  path_cost=float(r[:m] @ r[:m]), target_cost=float(tgt @ tgt),
-                                 obstacle_cost=float(r[m + 3:m + 3 + self.n_steps] @ r[m + 3:m + 3 + self.n_steps]))
+                                 obstacle_cost=float(r[m + 3:m + 3 + n_steps] @ r[m + 3:m + 3 + n_steps]))
 
 
 @dataclass(frozen=True)
